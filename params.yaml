@@ -3,7 +3,8 @@
 # The shortened CI profile (profiles/ci.yaml) overrides some of these values and nothing else.
 
 seed: 1            # every random source derives from this integer
-reward: dq         # dq (the paper's Eq. 9) | euler (the paper's baseline) | dq_dense (Eq. 9 without its sign rule)
+reward: dq         # pose-error representation: dq (the paper's dual quaternions) | euler (the paper's baseline)
+reward_form: eq9   # eq9 (the paper's Eq. 9) | progress (potential-based: k·(E(t-1) - E(t)), E = λr·θ + λd·d)
 
 assets:
   # Upstream sites; point them at an offline mirror with file:// URLs (see README).
@@ -62,12 +63,19 @@ env:
   home_joint_noise_rad: 0.02         # uniform noise on each joint at reset
   grasp_depth_m: 0.06                # TCP this far below the object top (at most half its height): 90 % oracle grasps vs 75 % at 0.03
   min_tcp_height_m: 0.05             # TCP never below table top + this (open fingertips reach 47 mm past it)
-  max_object_tilt_rad: 0.5           # beyond this the object counts as knocked over
+  max_object_tilt_rad: 0.5           # beyond this the object counts as knocked over (counted, never an episode end)
+  reach_object: static               # static: held in place while reaching, as the authors' 50 kg objects | dynamic
+  max_joint_step_rad: 0.3            # an IK solution moving a joint further in one step is refused (UR5e: ~π rad/s)
+  workspace_low_xy_m: [-0.35, -0.85] # goals are clipped to this box (base frame) ...
+  workspace_high_xy_m: [0.35, -0.15]
+  max_tcp_height_m: 0.5              # ... and below this height (the floor is min_tcp_height_m)
 
 reward_params:
   eta: 3.0
   lambda_r: 0.3183098861837907       # 1/pi
   lambda_d: 3.5
+  progress_scale: 30.0               # k of the progress form
+  improvement_tolerance: 1.0e-4      # Eq. 9: θ (rad) and d must shrink by more than this to count
 
 sac:
   learning_rate: 0.0003
@@ -84,6 +92,10 @@ sac:
   precision: auto                    # auto (bf16 where the hardware has it) | bf16 | fp32
   asymmetric: true                   # the critics also see the true target pose (simulation only)
   torch_threads: 2
+  encoder: critic                    # critic (encoder trained by the critic loss) | aux (+ target-pose head) | state (actor sees the target)
+  aux_weight: 1.0                    # weight of the aux head's loss beside the critic loss
+  warmup: random                     # the first learning_starts steps: random actions | oracle (noisy demonstrations)
+  warmup_noise: 0.3                  # std of the Gaussian noise on the oracle's warm-up actions
 
 pretrain:
   steps: 43500
@@ -101,3 +113,4 @@ evaluate:
   episode_seed: 20240501             # fixed episode list: the same for every reward and training seed
   success_thresholds_m: [0.01, 0.02, 0.05]
   success_threshold_rad: 0.1
+  blind_episodes: 200                # the blind baseline's fixed pose is fitted to this many other episodes

@@ -33,10 +33,11 @@ def make_env(scene_assets, small_params):
         env.close()
 
 
-@pytest.mark.parametrize("reward", ["dq", "euler", "dq_dense"])
+@pytest.mark.parametrize("reward", ["dq", "euler"])
+@pytest.mark.parametrize("reward_form", ["eq9", "progress"])
 @pytest.mark.parametrize("action_space", ["pose", "position"])
-def test_gymnasium_and_sb3_env_checkers_pass(make_env, reward, action_space):
-    env = make_env(reward=reward, action_space=action_space, max_steps=5)
+def test_gymnasium_and_sb3_env_checkers_pass(make_env, reward, reward_form, action_space):
+    env = make_env(reward=reward, reward_form=reward_form, action_space=action_space, max_steps=5)
     assert env.action_space.shape == ((6,) if action_space == "pose" else (3,))
     gym_check_env(env.unwrapped, skip_render_check=True)
     sb3_check_env(env.unwrapped, warn=False)
@@ -54,15 +55,25 @@ def test_observation_and_info_contract(make_env):
     assert info["dq_d"] == pytest.approx(info["linear_error_m"] / 2, abs=1e-9)
 
 
-def test_step_towards_the_target_is_rewarded_and_away_punished(make_env):
-    env = make_env()
+@pytest.mark.parametrize("reward_form", ["eq9", "progress"])
+def test_step_towards_the_target_is_rewarded_and_away_punished(make_env, reward_form):
+    env = make_env(reward_form=reward_form)
     env.reset(seed=1)
     towards = env.unwrapped.oracle_action()
     _, reward, *_ = env.step(towards)
     assert reward > 0
     _, reward, *_ = env.step(-towards)
     assert reward < 0
-    assert abs(reward) <= env.unwrapped.params.reward_params.eta
+    if reward_form == "eq9":
+        assert abs(reward) <= env.unwrapped.params.reward_params.eta
+
+
+def test_state_observation_renders_no_camera(make_env):
+    env = make_env(observation="state")
+    observation, _ = env.reset(seed=2)
+    assert set(observation) == {"tcp", "target"}
+    observation, *_ = env.step(env.action_space.sample())
+    assert set(observation) == {"tcp", "target"}
 
 
 def test_seeded_resets_are_identical(make_env):
@@ -89,22 +100,102 @@ def test_scripted_controller_reaches_the_target(make_env, object_id):
         env.reset(seed=0, options={"episode": spec})
         for _ in range(unwrapped.cfg.max_steps):
             _, _, terminated, truncated, info = env.step(unwrapped.oracle_action())
-            assert not terminated, info["termination"]
+            assert not terminated
             if truncated:
                 break
         assert info["linear_error_m"] < 0.005
         assert info["angle_error_rad"] < 0.05
 
 
-def test_table_collision_terminates(make_env):
-    env = make_env(min_tcp_height_m=-0.2)
+def test_table_contact_is_counted_and_never_ends_the_episode(make_env):
+    """Ending early would forfeit the remaining rewards and entropy bonus (and escape Eq. 9's penalties)."""
+    env = make_env(min_tcp_height_m=-0.2, max_steps=25)
     env.reset(seed=0, options={"episode": EpisodeSpec("061_foam_brick", (0.1, -0.35), 0.0)})
     down = np.array([0, 0, -1, 0, 0, 0], dtype=np.float32)
+    contacts = 0
+    for step in range(25):
+        _, _, terminated, truncated, info = env.step(down)
+        assert not terminated
+        contacts += info["table_contact"]
+        assert truncated == (step == 24)
+    assert contacts > 0
+    assert info["episode_events"]["table_contacts"] == contacts
+
+
+def _sweep_through_object(env, spec):
+    """Drive the open hand sideways through the object at grasp height; return the object's displacement (m)."""
+    env.reset(seed=0, options={"episode": spec})
+    unwrapped = env.unwrapped
+    start, _ = unwrapped.object_pose()
+    target = unwrapped.target_position
+    for _ in range(25):  # above the object, aligned, then down to grasp height beside it
+        tcp, _ = unwrapped.arm.tcp_pose()
+        aim = target + np.array([0.12, 0.0, 0.0])  # beside it along the fingers' closing axis
+        action = np.zeros(6, dtype=np.float32)
+        action[:3] = np.clip((aim - tcp) / unwrapped.cfg.max_step_m, -1, 1)
+        env.step(action)
+    for _ in range(8):  # sweep across it: a finger pushes it
+        env.step(np.array([-1, 0, 0, 0, 0, 0], dtype=np.float32))
+    end, _ = unwrapped.object_pose()
+    return float(np.linalg.norm(end - start))
+
+
+@pytest.mark.parametrize("reach_object", ["static", "dynamic"])
+def test_object_is_held_while_reaching_only_when_static(make_env, reach_object):
+    env = make_env(reach_object=reach_object, max_steps=40)
+    moved = _sweep_through_object(env, EpisodeSpec("005_tomato_soup_can", (0.0, -0.5), 0.0))
+    if reach_object == "static":
+        assert moved < 1e-4
+    else:
+        assert moved > 0.05
+
+
+def test_released_object_falls_with_its_real_mass(make_env):
+    env = make_env(reach_object="static")
+    env.reset(seed=0, options={"episode": EpisodeSpec("061_foam_brick", (0.0, -0.5), 0.0)})
+    unwrapped = env.unwrapped
+    position, quat = unwrapped.object_pose()
+    unwrapped.world.set_body_pose(unwrapped.object_body, *unwrapped.world.pose_base_to_world(position + [0, 0, 0.05], quat))
+    unwrapped.world.step(24)
+    held, _ = unwrapped.object_pose()
+    assert held[2] == pytest.approx(position[2] + 0.05, abs=1e-6)
+    unwrapped.release_object()
+    unwrapped.world.step(240)
+    fallen, _ = unwrapped.object_pose()
+    assert fallen[2] == pytest.approx(position[2], abs=0.005)
+
+
+def test_random_cartesian_steps_are_small_joint_motions(make_env):
+    """With random actions: the TCP ends within 5 mm of the commanded goal in >= 99 % of steps and never
+    5 cm away; no commanded joint step exceeds max_joint_step_rad (refused steps hold the arm)."""
+    env = make_env(observation="state", max_steps=40)
+    unwrapped = env.unwrapped
+    rng = np.random.default_rng(0)
+    errors, commanded = [], []
+    for episode in range(20):
+        env.reset(seed=episode)
+        for _ in range(40):
+            action = rng.uniform(-1, 1, 6)
+            q_before = unwrapped.arm.joint_positions()
+            start, _ = unwrapped.arm.tcp_pose()
+            _, _, _, _, info = env.step(action)
+            goal = start if info["ik_failed"] else info["goal_position"]
+            errors.append(np.linalg.norm(info["tcp_position"] - goal))
+            if not info["ik_failed"]:
+                commanded.append(np.max(np.abs(unwrapped.last_joint_command - q_before)))
+    errors = np.asarray(errors)
+    assert np.mean(errors < 0.005) >= 0.99
+    assert errors.max() < 0.05
+    assert max(commanded) <= unwrapped.cfg.max_joint_step_rad + 1e-12
+
+
+def test_goals_are_clipped_to_the_workspace(make_env):
+    env = make_env(observation="state", max_steps=40)
+    env.reset(seed=0)
+    up = np.array([0, 0, 1, 0, 0, 0], dtype=np.float32)
     for _ in range(40):
-        _, _, terminated, _, info = env.step(down)
-        if terminated:
-            break
-    assert info["termination"] == "table_collision"
+        _, _, _, _, info = env.step(up)
+    assert info["tcp_position"][2] <= env.unwrapped.cfg.max_tcp_height_m + 0.005
 
 
 def test_unknown_reward_and_option_are_refused(make_env):

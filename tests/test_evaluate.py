@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from dqpipe.env import ReachEnv
-from dqpipe.evaluate import evaluate_agent, interval, oracle_policy, run_episode
+from dqpipe.evaluate import evaluate_agent, oracle_policy, run_episode
+from dqpipe.stats import interval
 from dqpipe.learn.train import RunPaths, TrainingRun
 from dqpipe.manipulation import grasp_and_carry_home
 from dqpipe.tables import write_rows_csv

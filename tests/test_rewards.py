@@ -6,9 +6,10 @@ from scipy.spatial.transform import Rotation
 
 from dqpipe.config import RewardParams
 from dqpipe.errors import ConfigError
-from dqpipe.rewards import PoseError, dq_error, error_function, euler_error, magnitude, reward
+from dqpipe.rewards import PoseError, dq_error, error_function, euler_error, magnitude, reward, reward_function, weighted_error
 
-PARAMS = RewardParams(eta=3.0, lambda_r=1 / np.pi, lambda_d=3.5)
+PARAMS = RewardParams(eta=3.0, lambda_r=1 / np.pi, lambda_d=3.5, progress_scale=30.0, improvement_tolerance=1e-4)
+EXACT = RewardParams(eta=3.0, lambda_r=1 / np.pi, lambda_d=3.5, progress_scale=30.0, improvement_tolerance=0.0)
 DOWN = Rotation.from_euler("xyz", [np.pi, 0, 0]).as_quat()  # tool pointing down
 TARGET = (np.array([0.1, -0.5, 0.1]), DOWN)
 
@@ -34,7 +35,7 @@ def test_only_both_errors_shrinking_is_positive():
 
 @settings(max_examples=300, deadline=None)
 @given(st.floats(0, np.pi), st.floats(0, 3), st.floats(0, np.pi), st.floats(0, 3))
-def test_reward_is_bounded_by_eta(theta, d, prev_theta, prev_d):
+def test_eq9_is_bounded_by_eta(theta, d, prev_theta, prev_d):
     r = reward(PoseError(theta, d), PoseError(prev_theta, prev_d), PARAMS)
     assert 0 < abs(r) <= PARAMS.eta
     assert np.isfinite(r)
@@ -67,13 +68,46 @@ def test_unknown_reward_lists_valid_names():
         error_function("typo")
 
 
-def test_dense_variant_drops_the_sign_rule_and_pays_most_at_the_target():
+def test_unknown_form_lists_valid_names():
+    with pytest.raises(ConfigError, match="unknown reward_form 'typo': use one of eq9, progress"):
+        reward_function("typo")
+
+
+def test_eq9_with_zero_tolerance_is_the_paper_to_the_letter():
     previous = PoseError(1.0, 0.2)
-    worse, better = PoseError(1.2, 0.3), PoseError(0.5, 0.1)
-    assert reward(worse, previous, PARAMS, signed=False) > 0  # never negative: ending early never pays
-    assert reward(better, previous, PARAMS, signed=False) > reward(worse, previous, PARAMS, signed=False)
-    assert reward(PoseError(0.0, 0.0), previous, PARAMS, signed=False) == PARAMS.eta
-    # Eq. 9 punishes a non-improving step near the target harder than far away; the dense form does not.
+    tiny = PoseError(1.0 - 1e-9, 0.2 - 1e-9)
+    assert reward(tiny, previous, EXACT) > 0
+    assert reward(PoseError(1.0, 0.2), previous, EXACT) < 0
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(0.01, np.pi), st.floats(0.001, 1.0), st.floats(-5e-5, 5e-5), st.floats(-5e-5, 5e-5))
+def test_eq9_jitter_below_the_tolerance_is_never_rewarded(theta, d, jitter_theta, jitter_d):
+    """A step that does not move the tool (IK refused, arm blocked) only jitters θ and d: always −, not a coin flip."""
+    previous = PoseError(theta, d)
+    jittered = PoseError(theta + jitter_theta, d + jitter_d)
+    assert reward(jittered, previous, PARAMS) == -magnitude(jittered, PARAMS)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.floats(0, np.pi), st.floats(0, 2.0)), min_size=2, max_size=40))
+def test_progress_return_telescopes_to_the_error_reduction(errors):
+    """The undiscounted return of the progress form is k·(E(0) − E(T)): whatever the path, only the final
+    error counts, so wandering, stalling or ending early never pays more than finishing the approach."""
+    errors = [PoseError(*e) for e in errors]
+    total = sum(reward(b, a, PARAMS, form="progress") for a, b in zip(errors, errors[1:]))
+    expected = PARAMS.progress_scale * (weighted_error(errors[0], PARAMS) - weighted_error(errors[-1], PARAMS))
+    assert total == pytest.approx(expected, abs=1e-9)
+
+
+def test_progress_pays_nothing_for_standing_still_and_is_signed_by_the_step():
+    here = PoseError(0.5, 0.1)
+    assert reward(here, here, PARAMS, form="progress") == 0.0
+    assert reward(PoseError(0.4, 0.05), here, PARAMS, form="progress") > 0
+    assert reward(PoseError(0.6, 0.15), here, PARAMS, form="progress") < 0
+
+
+def test_eq9_punishes_standing_still_near_the_target_hardest():
+    """Why Eq. 9 alone does not learn: a non-improving step costs most next to the target."""
     near, far = PoseError(0.05, 0.005), PoseError(2.0, 0.5)
     assert reward(near, near, PARAMS) < reward(far, far, PARAMS) < 0
-    assert reward(near, near, PARAMS, signed=False) > reward(far, far, PARAMS, signed=False) > 0

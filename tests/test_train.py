@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+import torch
 
 from dqpipe.errors import ConfigError
 from dqpipe.learn.agent import ImageSAC
@@ -103,3 +104,64 @@ TrainingRun(params, "pretrain", RunPaths(Path({str(tmp_path / 'run')!r}), Path({
     assert summary["steps"] >= 240 and summary["resumed_from_step"] == killed_at
     steps = [int(line.split(",")[0]) for line in (tmp_path / "metrics" / "validation.csv").read_text().splitlines()[1:]]
     assert steps == sorted(set(steps)) and steps[-1] >= 240  # no duplicate validations after the resume
+
+
+def _parameters(model) -> dict:
+    return {k: v.detach().clone() for k, v in model.policy.state_dict().items()}
+
+
+def test_resumed_run_makes_the_same_next_update_as_the_uninterrupted_one(tiny_params, scene_assets, tmp_path):
+    """Networks, optimizers, the entropy coefficient, the replay buffer and the RNGs all come back."""
+    from stable_baselines3.common.logger import configure
+
+    params = dataclasses.replace(tiny_params, pretrain=dataclasses.replace(tiny_params.pretrain, steps=24, eval_every=24))
+    paths = RunPaths(tmp_path / "models" / "pretrain", tmp_path / "metrics" / "pretrain")
+    live = TrainingRun(params, "pretrain", paths, scene_dir=scene_assets.scene_dir,
+                       objects_manifest=scene_assets.objects_manifest, progress_bar=False)
+    live.run()  # ends with the checkpoint at step 24
+    resumed = TrainingRun(params, "pretrain", paths, scene_dir=scene_assets.scene_dir,
+                          objects_manifest=scene_assets.objects_manifest, progress_bar=False)
+    assert resumed.prepare() == 24 and resumed.resumed
+    # The live run made one update after its checkpoint (SB3 updates after the rollout the checkpoint
+    # was taken in); the resumed run owes it and makes it before collecting anything.
+    assert resumed.model.pending_updates == 1
+    resumed.model.set_logger(configure(None, []))
+    resumed.model.apply_pending_updates()
+    assert resumed.model.log_ent_coef.item() == live.model.log_ent_coef.item() != 0.0  # α restored, not reset to 1
+    live_parameters, resumed_parameters = _parameters(live.model), _parameters(resumed.model)
+    for key in live_parameters:
+        assert torch.equal(live_parameters[key], resumed_parameters[key]), key
+
+
+def test_finetuning_starts_from_the_pretrained_state_without_a_random_warmup(tiny_params, scene_assets, tmp_path):
+    _, paths = run(tiny_params, "pretrain", tmp_path, scene_assets)
+    init_model, _ = pretrained_inputs(paths.run_dir, keep_replay_buffer=False)
+    pretrained = ImageSAC.load(init_model, device="cpu")
+    finetune = TrainingRun(tiny_params, "finetune", RunPaths(tmp_path / "models" / "finetune", tmp_path / "metrics" / "finetune"),
+                           scene_dir=scene_assets.scene_dir, objects_manifest=scene_assets.objects_manifest,
+                           init_model=init_model, progress_bar=False)
+    finetune.prepare()
+    model = finetune.model
+    assert model.log_ent_coef.item() == pretrained.log_ent_coef.item() != 0.0
+    assert model.warmup == "policy" and model.learning_starts == tiny_params.sac.batch_size
+    for key, value in pretrained.policy.state_dict().items():
+        assert torch.equal(model.policy.state_dict()[key], value), key
+    expected = pretrained.critic.optimizer.state_dict()["state"]
+    restored = model.critic.optimizer.state_dict()["state"]
+    assert expected and all(torch.equal(expected[i]["exp_avg"], restored[i]["exp_avg"]) for i in expected)
+
+
+def test_a_stale_run_is_moved_aside_not_deleted(tiny_params, scene_assets, tmp_path):
+    params = dataclasses.replace(tiny_params, pretrain=dataclasses.replace(tiny_params.pretrain, steps=24, eval_every=24))
+    _, paths = run(params, "pretrain", tmp_path, scene_assets)
+    old = (paths.checkpoint_dir / "state.json").read_text()
+    # A memory guard failure with other params must leave the old run untouched...
+    huge = dataclasses.replace(params, seed=params.seed + 1, sac=dataclasses.replace(params.sac, buffer_size=10**9))
+    with pytest.raises(ConfigError):
+        run(huge, "pretrain", tmp_path, scene_assets)
+    assert (paths.checkpoint_dir / "state.json").read_text() == old
+    # ... and a run with other params starts over, keeping the old one beside it.
+    run(dataclasses.replace(params, seed=params.seed + 1), "pretrain", tmp_path, scene_assets)
+    stale = paths.run_dir.with_name(paths.run_dir.name + ".stale")
+    assert (stale / "checkpoint" / "state.json").read_text() == old
+    assert (paths.checkpoint_dir / "state.json").read_text() != old

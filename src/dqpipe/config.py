@@ -18,7 +18,12 @@ import yaml
 
 from dqpipe.errors import ConfigError
 
-REWARDS = ("dq", "euler", "dq_dense")
+REWARDS = ("dq", "euler")
+"""Pose-error representations (``reward``): the paper's comparison."""
+REWARD_FORMS = ("eq9", "progress")
+"""Reward forms (``reward_form``): the paper's Eq. 9, or potential-based progress."""
+ENCODER_SIGNALS = ("critic", "aux", "state")
+"""What shapes the actor's view (``sac.encoder``): see :class:`SacParams`."""
 
 
 def _positive(value: float) -> str | None:
@@ -95,6 +100,15 @@ class EnvParams:
     grasp_depth_m: float = dataclasses.field(metadata=_check(_non_negative))
     min_tcp_height_m: float
     max_object_tilt_rad: float = dataclasses.field(metadata=_check(_positive))
+    reach_object: Literal["static", "dynamic"]
+    """``static``: the object cannot move while reaching (the authors' objects weighed 50 kg); its real
+    mass is restored for the grasp. ``dynamic``: real mass throughout (knock-overs are counted)."""
+    max_joint_step_rad: float = dataclasses.field(metadata=_check(_positive))
+    """An IK solution moving any joint further than this in one step is refused like an IK failure."""
+    workspace_low_xy_m: tuple[float, float]
+    workspace_high_xy_m: tuple[float, float]
+    max_tcp_height_m: float = dataclasses.field(metadata=_check(_positive))
+    """Goals are clipped to this box (base frame, m); the floor is ``min_tcp_height_m``."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,6 +118,10 @@ class RewardParams:
     eta: float = dataclasses.field(metadata=_check(_positive))
     lambda_r: float = dataclasses.field(metadata=_check(_positive))
     lambda_d: float = dataclasses.field(metadata=_check(_positive))
+    progress_scale: float = dataclasses.field(metadata=_check(_positive))
+    """k of the progress form, reward per unit of E = λr·θ + λd·d."""
+    improvement_tolerance: float = dataclasses.field(metadata=_check(_non_negative))
+    """Eq. 9 counts θ (rad) or d (length unit) as shrunk only by more than this."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,6 +140,15 @@ class SacParams:
     precision: Literal["auto", "bf16", "fp32"]
     asymmetric: bool
     torch_threads: int = dataclasses.field(metadata=_check(_positive))
+    encoder: Literal["critic", "aux", "state"]
+    """``critic``: the image encoder learns from the critic loss only; ``aux``: also from an auxiliary
+    head regressing the true target pose from the image features (weight ``aux_weight``); ``state``:
+    the actor reads the true target pose too (a state-based check, the image agent's upper bound)."""
+    aux_weight: float = dataclasses.field(metadata=_check(_non_negative))
+    warmup: Literal["random", "oracle"]
+    """The behaviour policy of the first ``learning_starts`` steps: uniform random actions, or the
+    scripted oracle with Gaussian noise of std ``warmup_noise`` (demonstrations in the replay buffer)."""
+    warmup_noise: float = dataclasses.field(metadata=_check(_non_negative))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,6 +172,8 @@ class EvaluateParams:
     episode_seed: int = dataclasses.field(metadata=_check(_non_negative))
     success_thresholds_m: tuple[float, ...]
     success_threshold_rad: float = dataclasses.field(metadata=_check(_positive))
+    blind_episodes: int = dataclasses.field(metadata=_check(_positive))
+    """Training-distribution episodes (not the evaluation list) the blind baseline's fixed pose is fitted to."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,7 +181,8 @@ class Params:
     """All of ``params.yaml``."""
 
     seed: int = dataclasses.field(metadata=_check(_non_negative))
-    reward: Literal["dq", "euler", "dq_dense"]
+    reward: Literal["dq", "euler"]
+    reward_form: Literal["eq9", "progress"]
     assets: AssetsParams
     objects: ObjectsParams
     convert: ConvertParams

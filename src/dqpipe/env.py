@@ -3,23 +3,30 @@
 It glues the world, arm, gripper, cameras, task and reward; it holds no maths of its own.
 
 Observation (``Dict``), every pose in the robot base frame:
-  - ``images``: uint8 ``(6, H, W)``: wrist, front, side cameras × (greyscale, depth), each the
-    [0, 1] value scaled to 0-255 (the policy divides by 255);
+  - ``images`` (not with ``observation="state"``): uint8 ``(6, H, W)``: wrist, front, side cameras ×
+    (greyscale, depth), each the [0, 1] value scaled to 0-255 (the policy divides by 255);
   - ``tcp``: float32 ``(9,)``: TCP position (m) and the first two columns of its rotation matrix
     (the continuous 6-D rotation representation: a quaternion's sign flip at w = 0 is exactly
     where a tool pointing down sits);
-  - ``target`` (only with ``privileged=True``): the grasp target in the same 9-D form, for an
-    asymmetric critic; the actor must not read it.
+  - ``target`` (only with ``privileged=True`` or ``observation="state"``): the grasp target in the
+    same 9-D form, for an asymmetric critic or a state-based check.
 Action: ``Box(-1, 1, (6,))``: a TCP position step in the base frame (× ``max_step_m``) and a
 rotation-vector step in the base frame (× ``max_step_rad``), or ``(3,)`` with ``action_space:
-position`` (orientation held). The stepped pose becomes joint references by closed-form IK
-(nearest solution to the current joints) tracked by position control for ``physics_substeps``.
+position`` (orientation held). The goal is clipped to the workspace box (``workspace_*``,
+``min_tcp_height_m``, ``max_tcp_height_m``) and becomes joint references by closed-form IK
+(nearest solution to the current joints), tracked by position control for ``physics_substeps``.
+A goal that IK cannot reach, or whose solution moves a joint more than ``max_joint_step_rad``
+(a branch switch, a swing through a singularity), is refused: the arm holds its references and
+``info["ik_failed"]`` is set.
 
-Episode end:
-  - truncated after ``max_steps`` steps;
-  - terminated when an arm or gripper link touches the table (``info["termination"] = "table_collision"``);
-  - terminated when the object is knocked over: tilted more than ``max_object_tilt_rad`` from its
-    resting orientation, or fallen below the table top (``"object_knocked_over"``).
+Reward: ``reward`` (the representation, ``dq`` | ``euler``) in form ``reward_form`` (``eq9`` |
+``progress``), see :mod:`dqpipe.rewards`.
+
+Episode end: truncated after ``max_steps`` steps, never terminated. Contacts are counted in the
+info instead (``table_contact``, ``object_knocked_over``): an early end would forfeit the rest of the
+episode's rewards and entropy bonus, and under Eq. 9 it would be an escape. With ``reach_object:
+static`` the object is held in place while reaching (the authors' objects weighed 50 kg), and
+:meth:`ReachEnv.release_object` gives it back its mass for the grasp.
 """
 
 from __future__ import annotations
@@ -61,26 +68,31 @@ class ReachEnv(gym.Env):
 
     Args:
         reward: ``dq`` or ``euler``; default: ``params.yaml``'s ``reward``.
+        reward_form: ``eq9`` or ``progress``; default: ``params.yaml``'s ``reward_form``.
         object_ids: the objects episodes draw from; default: ``objects.train``.
         params: validated params; default: read from ``params_path``.
         scene_dir: the ``scene`` stage's output (``robot.urdf``, ``robot.json``).
         objects_manifest: the ``convert`` stage's ``objects.json``.
         privileged: add the true target pose to the observation (for an asymmetric critic).
+        observation: ``images`` (the cameras and the TCP pose) or ``state`` (the TCP and target poses
+            only, no rendering: the state-based check of the learner).
         env_overrides: any :class:`~dqpipe.config.EnvParams` field, e.g. ``max_steps=10``.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}  # 10 Hz control
 
     def __init__(
         self,
         reward: str | None = None,
         object_ids=None,
         *,
+        reward_form: str | None = None,
         params: Params | None = None,
         params_path: str | Path = "params.yaml",
         scene_dir: str | Path = "data/scene",
         objects_manifest: str | Path = "data/ycb/objects.json",
         privileged: bool = False,
+        observation: str = "images",
         camera_resolution: int | None = None,
         render_mode: str | None = None,
         **env_overrides,
@@ -90,8 +102,12 @@ class ReachEnv(gym.Env):
         self.params = params
         self.cfg: EnvParams = _override(params.env, env_overrides)
         self.reward_name = reward if reward is not None else params.reward
-        self._reward = rewards.reward_spec(self.reward_name)
-        self._measure = self._reward.measure
+        self._measure = rewards.error_function(self.reward_name)
+        self.reward_form = reward_form if reward_form is not None else params.reward_form
+        self._reward = rewards.reward_function(self.reward_form)
+        if observation not in ("images", "state"):
+            raise ConfigError(f"observation={observation!r} is not valid: use images or state")
+        self.observation_mode = observation
         self.object_ids = tuple(object_ids) if object_ids is not None else params.objects.train
         if not self.object_ids:
             raise ConfigError("object_ids is empty: give at least one YCB object id")
@@ -138,11 +154,10 @@ class ReachEnv(gym.Env):
         self.closing_yaw_offset_rad = self._closing_yaw_offset()
 
         resolution = scene.camera_resolution
-        observation = {
-            "images": spaces.Box(0, 255, (6, resolution, resolution), np.uint8),
-            "tcp": spaces.Box(-np.inf, np.inf, (9,), np.float32),
-        }
-        if privileged:
+        observation = {"tcp": spaces.Box(-np.inf, np.inf, (9,), np.float32)}
+        if observation_mode_images := self.observation_mode == "images":
+            observation["images"] = spaces.Box(0, 255, (6, resolution, resolution), np.uint8)
+        if privileged or not observation_mode_images:
             observation["target"] = spaces.Box(-np.inf, np.inf, (9,), np.float32)
         self.observation_space = spaces.Dict(observation)
         action_dims = 6 if self.cfg.action_space == "pose" else 3
@@ -170,6 +185,8 @@ class ReachEnv(gym.Env):
         self.arm.reset_joints(self.home_q + noise)
         self.gripper.reset_open()
         self._place_object(spec)
+        self.table_contacts = self.knock_overs = self.ik_failures = 0
+        self.last_joint_command = self.arm.joint_positions()
         tcp_position, tcp_quat = self.arm.tcp_pose()
         info = self.catalogue[spec.object_id]
         object_position, object_quat = self.object_pose()
@@ -190,32 +207,48 @@ class ReachEnv(gym.Env):
     def step(self, action):
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         tcp_position, tcp_quat = self.arm.tcp_pose()
-        goal_position = tcp_position + action[:3] * self.cfg.max_step_m
-        goal_position[2] = max(goal_position[2], self.table_top_base_z_m + self.cfg.min_tcp_height_m)
-        if self.cfg.action_space == "pose":
-            goal_quat = (Rotation.from_rotvec(action[3:] * self.cfg.max_step_rad) * Rotation.from_quat(tcp_quat)).as_quat()
-        else:
-            goal_quat = tcp_quat
-        q = self.arm.inverse(goal_position, goal_quat, self.arm.joint_positions())
+        goal_position, goal_quat = self.goal_pose(tcp_position, tcp_quat, action)
+        q = self.arm.inverse(goal_position, goal_quat, self.arm.joint_positions(), max_joint_step_rad=self.cfg.max_joint_step_rad)
         ik_failed = q is None
         if not ik_failed:
             self.arm.command_joints(q)
+            self.last_joint_command = q
         self.world.step(self.cfg.physics_substeps)
         self.steps += 1
 
         tcp_position, tcp_quat = self.arm.tcp_pose()
         error = self._measure(tcp_position, tcp_quat, self.target_position, self.target_quat_xyzw)
-        reward = rewards.reward(
-            error, self.previous_error, self.params.reward_params,
-            rotation_controlled=self.cfg.action_space == "pose", signed=self._reward.signed,
-        )
+        reward = self._reward(error, self.previous_error, self.params.reward_params,
+                              rotation_controlled=self.cfg.action_space == "pose")
         self.previous_error = error
-        termination = self._termination()
-        truncated = self.steps >= self.cfg.max_steps and termination is None
+        table_contact, knocked_over = self._contact_events()
+        self.table_contacts += table_contact
+        self.knock_overs += knocked_over
+        self.ik_failures += ik_failed
+        truncated = self.steps >= self.cfg.max_steps
         info = self._info(tcp_position, tcp_quat, error)
-        info["ik_failed"] = ik_failed
-        info["termination"] = termination
-        return self._observation(tcp_position, tcp_quat), float(reward), termination is not None, truncated, info
+        info.update(
+            ik_failed=ik_failed, table_contact=table_contact, object_knocked_over=knocked_over,
+            goal_position=goal_position if not ik_failed else None,
+            episode_events={"table_contacts": self.table_contacts, "knock_overs": self.knock_overs,
+                            "ik_failures": self.ik_failures},
+        )
+        return self._observation(tcp_position, tcp_quat), float(reward), False, truncated, info
+
+    def goal_pose(self, tcp_position, tcp_quat, action) -> tuple[np.ndarray, np.ndarray]:
+        """The TCP pose an action in [-1, 1] asks for, clipped to the workspace box (base frame)."""
+        low = np.array([*self.cfg.workspace_low_xy_m, self.table_top_base_z_m + self.cfg.min_tcp_height_m])
+        high = np.array([*self.cfg.workspace_high_xy_m, self.table_top_base_z_m + self.cfg.max_tcp_height_m])
+        goal_position = np.clip(tcp_position + action[:3] * self.cfg.max_step_m, low, high)
+        if self.cfg.action_space == "pose":
+            goal_quat = (Rotation.from_rotvec(action[3:] * self.cfg.max_step_rad) * Rotation.from_quat(tcp_quat)).as_quat()
+        else:
+            goal_quat = tcp_quat
+        return goal_position, goal_quat
+
+    def release_object(self) -> None:
+        """Give a held (``reach_object: static``) object back its real mass, for the grasp."""
+        self.world.set_static(self.object_body, False)
 
     def render(self):
         """An RGB preview: the three cameras' grey and depth images side by side, uint8 (H, 6W, 3)."""
@@ -228,14 +261,15 @@ class ReachEnv(gym.Env):
 
     # ---- the scripted reference ---------------------------------------------------------------
 
-    def oracle_action(self) -> np.ndarray:
-        """The scripted controller's action for the current state (it reads the true target)."""
+    def oracle_action(self, goal_position=None, goal_quat_xyzw=None) -> np.ndarray:
+        """The scripted controller's action for the current state, towards the true target (or towards
+        the given goal pose in the base frame)."""
         tcp_position, tcp_quat = self.arm.tcp_pose()
         return oracle_action(
             tcp_position,
             tcp_quat,
-            self.target_position,
-            self.target_quat_xyzw,
+            self.target_position if goal_position is None else goal_position,
+            self.target_quat_xyzw if goal_quat_xyzw is None else goal_quat_xyzw,
             max_step_m=self.cfg.max_step_m,
             max_step_rad=self.cfg.max_step_rad,
             action_space=self.cfg.action_space,
@@ -254,6 +288,8 @@ class ReachEnv(gym.Env):
         position_base = np.array([*spec.position_xy_m, self.table_top_base_z_m + info.com_height_m])
         position_world, quat_world = self.world.pose_base_to_world(position_base, spawn_quat_xyzw(info, spec.yaw_rad))
         self.object_body = self.world.load_object(info.urdf, position_world, quat_world)
+        if self.cfg.reach_object == "static":
+            self.world.set_static(self.object_body, True)
 
     def _closing_yaw_offset(self) -> float:
         """Yaw, in the TCP frame, of the gripper's closing direction (from the hand's geometry)."""
@@ -263,18 +299,19 @@ class ReachEnv(gym.Env):
         direction = Rotation.from_quat(tcp_quat_world).inv().apply(self.gripper.closing_direction_world())
         return float(np.arctan2(direction[1], direction[0]))
 
-    def _termination(self) -> str | None:
-        if self.world.contacts(self.robot_id, self.table_id):
-            return "table_collision"
+    def _contact_events(self) -> tuple[bool, bool]:
+        """(an arm or gripper link touches the table, the object is tilted or fallen off) this step."""
+        table_contact = bool(self.world.contacts(self.robot_id, self.table_id))
         position, quat = self.object_pose()
         info = self.catalogue[self.episode.object_id]
-        if tilt_rad(info, quat) > self.cfg.max_object_tilt_rad or position[2] < self.table_top_base_z_m:
-            return "object_knocked_over"
-        return None
+        knocked_over = tilt_rad(info, quat) > self.cfg.max_object_tilt_rad or position[2] < self.table_top_base_z_m
+        return table_contact, bool(knocked_over)
 
     def _observation(self, tcp_position, tcp_quat) -> dict:
-        observation = {"images": self.cameras.render_all(), "tcp": pose_features(tcp_position, tcp_quat)}
-        if self.privileged:
+        observation = {"tcp": pose_features(tcp_position, tcp_quat)}
+        if self.observation_mode == "images":
+            observation["images"] = self.cameras.render_all()
+        if "target" in self.observation_space.spaces:
             observation["target"] = pose_features(self.target_position, self.target_quat_xyzw)
         return observation
 

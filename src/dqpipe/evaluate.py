@@ -6,20 +6,19 @@ draws. A *policy* here is any callable ``policy(observation, env) -> action``.
 
 Per episode (errors between the TCP and the grasp target at the episode's end, base frame):
 ``linear_error_m`` (Euclidean), ``angle_error_rad`` (geodesic, [0, π]), ``euler_error_rad``
-(the paper's Euler-norm), ``return``, ``length``, ``termination``, success at each distance
+(the paper's Euler-norm), ``return``, ``length``, the episode's contact and IK-failure counts, success at each distance
 threshold and at ``pose`` (20 mm and the angle threshold together); with ``grasp=True`` also the
 manipulation outcome (``grasp_success`` ...).
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 
 import numpy as np
-from scipy import stats
 
 from dqpipe.manipulation import grasp_and_carry_home
+from dqpipe.stats import success_key, summarize, summarize_per_object, summarize_reach  # noqa: F401 (re-exported)
 from dqpipe.task import EpisodeSpec
 
 Policy = Callable[[dict, object], np.ndarray]
@@ -28,6 +27,68 @@ Policy = Callable[[dict, object], np.ndarray]
 def oracle_policy(observation, env) -> np.ndarray:
     """The scripted reference: steers with the true target pose."""
     return env.unwrapped.oracle_action()
+
+
+def do_nothing_policy(observation, env) -> np.ndarray:
+    """The floor: the zero action, so the TCP stays at home."""
+    return np.zeros(env.action_space.shape, dtype=np.float32)
+
+
+def fixed_pose_policy(position_m, quat_xyzw) -> Policy:
+    """Blind: the oracle's controller steering to one fixed pose (base frame) in every episode; it
+    reads the TCP pose only, never a camera or the target."""
+    position_m, quat_xyzw = np.asarray(position_m, dtype=np.float64), np.asarray(quat_xyzw, dtype=np.float64)
+
+    def act(observation, env):
+        return env.unwrapped.oracle_action(position_m, quat_xyzw)
+
+    return act
+
+
+def best_fixed_pose(targets: Sequence[tuple[np.ndarray, np.ndarray]], iterations: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """The one pose nearest a sample of targets (base frame): the geometric median of the positions (the
+    point of least mean distance, Weiszfeld's iteration) and the medoid of the orientations (the sampled
+    orientation of least mean geodesic angle to the others). Returns (position m, quat_xyzw)."""
+    positions = np.array([p for p, _ in targets], dtype=np.float64)
+    point = positions.mean(axis=0)
+    for _ in range(iterations):
+        distances = np.maximum(np.linalg.norm(positions - point, axis=1), 1e-12)
+        point = (positions / distances[:, None]).sum(axis=0) / (1.0 / distances).sum()
+    quats = np.array([q for _, q in targets], dtype=np.float64)
+    cosines = np.clip(np.abs(quats @ quats.T), 0.0, 1.0)  # |<q_i, q_j>| = cos(angle / 2)
+    medoid = int(np.argmin((2.0 * np.arccos(cosines)).mean(axis=1)))
+    return point, quats[medoid]
+
+
+def sample_targets(env, specs: Sequence[EpisodeSpec]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The grasp target of each episode (resets only, no steps)."""
+    targets = []
+    for spec in specs:
+        _, info = env.reset(seed=0, options={"episode": spec})
+        targets.append((info["target_position"], info["target_quaternion_xyzw"]))
+    return targets
+
+
+def recording(policy: Policy, frames: list) -> Policy:
+    """``policy`` that also keeps each observation's images (for the camera check)."""
+
+    def act(observation, env):
+        frames.append(observation["images"])
+        return policy(observation, env)
+
+    return act
+
+
+def with_images_of(policy: Policy, frames: Sequence[np.ndarray]) -> Policy:
+    """``policy`` fed, at step t, the images another episode showed at step t (the last where it was
+    shorter); every other input untouched."""
+    step = iter(range(1 << 30))
+
+    def act(observation, env):
+        t = next(step)
+        return policy({**observation, "images": frames[min(t, len(frames) - 1)]}, env)
+
+    return act
 
 
 def agent_policy(model) -> Policy:
@@ -40,14 +101,10 @@ def agent_policy(model) -> Policy:
     return act
 
 
-def success_key(threshold_m: float) -> str:
-    return f"success_{round(threshold_m * 1000)}mm"
-
-
 def run_episode(env, policy: Policy, spec: EpisodeSpec, *, grasp: bool = False,
                 success_thresholds_m: Sequence[float] = (0.01, 0.02, 0.05), success_threshold_rad: float = 0.1) -> dict:
     """One deterministic reach episode on ``spec`` (then the manipulation task if ``grasp``)."""
-    observation, info = env.reset(seed=0, options={"episode": spec})
+    observation, info = env.reset(seed=spec.reset_seed, options={"episode": spec})
     episode_return, length, terminated, truncated = 0.0, 0, False, False
     while not (terminated or truncated):
         observation, reward, terminated, truncated, info = env.step(policy(observation, env))
@@ -60,7 +117,7 @@ def run_episode(env, policy: Policy, spec: EpisodeSpec, *, grasp: bool = False,
         "spawn_yaw_rad": spec.yaw_rad,
         "return": episode_return,
         "length": length,
-        "termination": info.get("termination") or ("truncated" if truncated else ""),
+        **info.get("episode_events", {}),
         "linear_error_m": info["linear_error_m"],
         "angle_error_rad": info["angle_error_rad"],
         "euler_error_rad": info["euler_error_rad"],
@@ -83,54 +140,20 @@ def run_episodes(env, policy: Policy, specs: Sequence[EpisodeSpec], **kwargs) ->
     return rows
 
 
-def interval(values: Sequence[float], confidence: float = 0.95) -> dict:
-    """Mean, sample standard deviation, the t-interval of the mean (``ci95_low``/``ci95_high``) and ``n``."""
-    values = np.asarray(values, dtype=np.float64)
-    n = len(values)
-    mean = float(values.mean()) if n else math.nan
-    std = float(values.std(ddof=1)) if n > 1 else 0.0
-    half = float(stats.t.ppf(0.5 + confidence / 2, n - 1) * std / math.sqrt(n)) if n > 1 else 0.0
-    return {"mean": mean, "std": std, "ci95_low": mean - half, "ci95_high": mean + half, "n": n}
-
-
-def rate(flags: Sequence[bool]) -> float:
-    return float(np.mean(np.asarray(flags, dtype=np.float64))) if len(flags) else math.nan
-
-
-def summarize_reach(rows: Sequence[dict]) -> dict:
-    """Means with intervals of the errors and the return; success rates."""
-    summary = {key: interval([r[key] for r in rows]) for key in ("linear_error_m", "angle_error_rad", "euler_error_rad", "return")}
-    for key in sorted({k for r in rows for k in r if k.startswith("success_")}):
-        summary[key] = rate([r[key] for r in rows])
-    return summary
-
-
-def summarize(rows: Sequence[dict]) -> dict:
-    """Reach and (where run) grasp summaries of a list of episodes."""
-    out = {"reach": summarize_reach(rows)}
-    if rows and "grasp_success" in rows[0]:
-        out["grasp"] = {"success_rate": rate([r["grasp_success"] for r in rows])}
-    return out
-
-
-def summarize_per_object(rows: Sequence[dict]) -> dict:
-    """:func:`summarize` for each object, with its episode count."""
-    return {
-        object_id: {"episodes": len(subset), **summarize(subset)}
-        for object_id in sorted({r["object_id"] for r in rows})
-        for subset in [[r for r in rows if r["object_id"] == object_id]]
-    }
-
-
-
-
 def evaluate_agent(params, model_path, *, scene_dir, objects_manifest) -> tuple[dict, dict, list[dict]]:
-    """The evaluate stage: the agent and the oracle on the fixed train and held-out episode lists.
+    """The evaluate stage: the agent, its baselines and its camera check on the fixed episode lists.
 
-    Returns ``(metrics, per_object, rows)``: ``metrics`` is ``eval.json``'s content (agent figures
-    at the top level, the oracle's under ``oracle``, the held-out objects under ``held_out``: the
-    headline numbers ``dvc exp show`` compares); ``per_object`` the same figures for each object
-    (``eval_per_object.json``); ``rows`` one dict per episode and policy (``eval_episodes.csv``).
+    Policies, all on the same episodes: ``agent``; ``oracle`` (steers with the true target);
+    ``do_nothing`` (stays at home); ``blind`` (drives to the best fixed pose of a separate sample of
+    ``evaluate.blind_episodes`` training-distribution episodes, never looking); and, on the training
+    objects, ``shuffled_images`` (the agent fed episode i+1's images in episode i, its TCP input untouched:
+    an agent that uses its cameras gets clearly worse).
+
+    Returns ``(metrics, per_object, rows)``: ``metrics`` is ``eval.json``'s content (agent figures at the
+    top level, the oracle's under ``oracle``, the others under ``baselines`` and ``ablation``, the
+    held-out objects under ``held_out``: the headline numbers ``dvc exp show`` compares); ``per_object``
+    the same figures for each object (``eval_per_object.json``); ``rows`` one dict per episode and policy
+    (``eval_episodes.csv``).
     """
     from pathlib import Path
 
@@ -152,23 +175,53 @@ def evaluate_agent(params, model_path, *, scene_dir, objects_manifest) -> tuple[
     # Under "run", not top level: `dvc exp show` would otherwise qualify the params `reward` and `seed`
     # as `params.yaml:reward` to tell them from these, and `--keep reward` would no longer find them.
     metrics = {"episodes": params.evaluate.episodes, "episode_seed": params.evaluate.episode_seed,
-               "run": {"reward": params.reward, "seed": params.seed, "model": model_path.as_posix()}}
+               "run": {"reward": params.reward, "reward_form": params.reward_form, "encoder": params.sac.encoder,
+                       "seed": params.seed, "model": model_path.as_posix()}}
     rows: list[dict] = []
     per_object: dict = {}
+    scene = params.scene
+
+    def make_env(object_ids, observation):
+        return ReachEnv(reward=params.reward, object_ids=object_ids, params=params, scene_dir=scene_dir,
+                        objects_manifest=objects_manifest, privileged=privileged, observation=observation)
+
+    # The blind pose: from training-distribution episodes that are not the evaluation list.
+    state_env = make_env(params.objects.train, "state")
+    blind_specs = episode_list(params.evaluate.episode_seed + 2, params.evaluate.blind_episodes, params.objects.train,
+                               scene.spawn_center_xy_m, scene.spawn_half_extent_m)
+    blind_position, blind_quat = best_fixed_pose(sample_targets(state_env, blind_specs))
+    state_env.close()
+    metrics["blind_pose"] = {"position_m": blind_position.tolist(), "quat_xyzw": blind_quat.tolist()}
+
     splits = [("train", params.objects.train)] + ([("held_out", params.objects.held_out)] if params.objects.held_out else [])
     for split, object_ids in splits:
-        env = ReachEnv(reward=params.reward, object_ids=object_ids, params=params, scene_dir=scene_dir,
-                       objects_manifest=objects_manifest, privileged=privileged)
+        image_env, state_env = make_env(object_ids, "images"), make_env(object_ids, "state")
         specs = episode_list(params.evaluate.episode_seed, params.evaluate.episodes, object_ids,
-                             params.scene.spawn_center_xy_m, params.scene.spawn_half_extent_m)
-        results = {}
-        for policy_name, policy in (("agent", agent_policy(model)), ("oracle", oracle_policy)):
-            episode_rows = run_episodes(env, policy, specs, **settings)
-            results[policy_name] = summarize(episode_rows)
-            per_object.setdefault(split, {})[policy_name] = summarize_per_object(episode_rows)
-            rows.extend({"policy": policy_name, "split": split, "episode_seed": params.evaluate.episode_seed, **r} for r in episode_rows)
-        env.close()
-        section = {**results["agent"], "oracle": results["oracle"]}
+                             scene.spawn_center_xy_m, scene.spawn_half_extent_m)
+        results: dict[str, list[dict]] = {}
+        frames: list[list[np.ndarray]] = [[] for _ in specs]
+        agent = agent_policy(model)
+        results["agent"] = [{"episode": i, **run_episode(image_env, recording(agent, frames[i]), spec, **settings)}
+                            for i, spec in enumerate(specs)]
+        if split == "train":
+            results["shuffled_images"] = [
+                {"episode": i, **run_episode(image_env, with_images_of(agent, frames[(i + 1) % len(specs)]), spec, **settings)}
+                for i, spec in enumerate(specs)
+            ]
+        for name, policy in (("oracle", oracle_policy), ("do_nothing", do_nothing_policy),
+                             ("blind", fixed_pose_policy(blind_position, blind_quat))):
+            results[name] = run_episodes(state_env, policy, specs, **settings)
+        image_env.close()
+        state_env.close()
+        for name, episode_rows in results.items():
+            per_object.setdefault(split, {})[name] = summarize_per_object(episode_rows)
+            rows.extend({"policy": name, "split": split, "episode_seed": params.evaluate.episode_seed, **r} for r in episode_rows)
+        section = {
+            **summarize(results["agent"]), "oracle": summarize(results["oracle"]),
+            "baselines": {name: summarize(results[name]) for name in ("do_nothing", "blind")},
+        }
+        if "shuffled_images" in results:
+            section["ablation"] = {"shuffled_images": summarize(results["shuffled_images"])}
         if split == "train":
             metrics.update(section)
         else:

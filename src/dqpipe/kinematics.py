@@ -405,13 +405,19 @@ def inverse(
     dh: DHParameters = UR5E_DH,
     wrist_singularity_eps: float = 1e-10,
     tolerance: float = 1e-9,
+    max_joint_step: float | None = None,
 ) -> NDArray[np.float64] | None:
     """Joint positions (radians, ``(6,)``) that put the tool at ``target``, nearest to ``q_current``.
 
     Closed form, so it never fails on a reachable pose and never flips the arm to another
     branch while a nearer one exists. ``target`` is the ``(4, 4)`` pose of the tool (DH frame 6
     when ``tool`` is None) in the DH base frame. Returns ``None`` when no solution within
-    ``joint_limits`` reaches it. See :func:`all_solutions` for the arguments.
+    ``joint_limits`` reaches it, or, with ``max_joint_step`` (radians), when every solution moves
+    some joint further than that from ``q_current`` (the nearest solution can be on another branch,
+    or far away next to a singularity). See :func:`all_solutions` for the other arguments.
     """
     solutions = all_solutions(target, q_current, tool, joint_limits, dh, wrist_singularity_eps, tolerance)
+    if max_joint_step is not None and solutions.shape[0]:
+        steps = np.max(np.abs(solutions - np.asarray(q_current, dtype=np.float64)), axis=-1)
+        solutions = solutions[steps <= max_joint_step]
     return solutions[0].copy() if solutions.shape[0] else None

@@ -55,6 +55,7 @@ def grasp_and_carry_home(env, settings: GraspSettings = GraspSettings()) -> dict
     ``fingers_in_contact`` (after closing and after the hold), ``lift_m`` (object height gain).
     """
     dt = env.world.time_step_s
+    env.release_object()  # held static while reaching: the grasp lifts its real mass
     object_start, _ = env.object_pose()
     env.gripper.close_until_contact(lambda: env.world.step(1), max_steps=int(settings.close_seconds / dt))
     contacts_after_close = sum(env.gripper.finger_contacts(env.object_body).values())

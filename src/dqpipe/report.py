@@ -36,7 +36,7 @@ from scipy import stats
 
 from dqpipe.cli import exit_status
 from dqpipe.errors import AssetError, DqpipeError
-from dqpipe.evaluate import interval
+from dqpipe.stats import interval
 from dqpipe.io import atomic_dir, write_json_atomic
 
 # Source: Frau-Alfaro et al., "Robotic approach trajectory using Reinforcement Learning with Dual Quaternions",
@@ -178,7 +178,7 @@ def smoothed_curve(curve: TrainingCurve, window: int) -> np.ndarray:
 
 
 def seed_interval(values: Sequence[float], confidence: float = 0.95) -> dict:
-    """:func:`dqpipe.evaluate.interval` over ``values``, one per seed."""
+    """:func:`dqpipe.stats.interval` over ``values``, one per seed."""
     return interval(values, confidence)
 
 

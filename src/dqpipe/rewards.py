@@ -1,27 +1,31 @@
-"""The paper's rewards: Eq. 9 with dual-quaternion errors (``dq``) or Euler errors (``euler``).
+"""The rewards: a pose-error *representation* (``reward``) times a reward *form* (``reward_form``).
 
-Both rewards share one form,
+Representations (how θ and d are measured between the tool-centre point (TCP) and the target):
 
-    r_t = +η·tanh(1 / (λr·θ_t + λd·d_t))   if θ_t < θ_{t−1} and d_t < d_{t−1}
-    r_t = −η·tanh(1 / (λr·θ_t + λd·d_t))   otherwise,
+- ``dq`` (the paper's): θ is the rotation angle and d the translation distance of the
+  dual-quaternion difference ``conj(q_tcp) ⊗ q_target`` (``dqpipe.dq``). θ is the geodesic angle
+  in [0, π]; d = ‖q_r*·q_d·q_r‖ is **half** the Euclidean distance, exactly as the paper writes it.
+- ``euler`` (the paper's baseline): θ is the L2 norm of the raw difference of extrinsic-XYZ Euler
+  angles (no wrapping, can reach ~2π·√3 for nearly equal orientations) and d the Euclidean
+  distance, in metres.
 
-and differ only in how θ and d are measured between the tool-centre point (TCP) and the target
-(a third, ``dq_dense``, is ours: see below):
+Forms (what is paid from the errors E(t) = λr·θ_t + λd·d_t of this step and the last):
 
-- ``dq``: θ is the rotation angle and d the translation distance of the dual-quaternion
-  difference ``conj(q_tcp) ⊗ q_target`` (``dqpipe.dq``). θ is the geodesic angle in [0, π];
-  d = ‖q_r*·q_d·q_r‖ is **half** the Euclidean distance, exactly as the paper writes it.
-- ``euler``: θ is the L2 norm of the raw difference of extrinsic-XYZ Euler angles (no wrapping,
-  can reach ~2π·√3 for nearly equal orientations) and d the Euclidean distance, in metres.
+- ``eq9`` (the paper's Eq. 9):
 
-- ``dq_dense`` (not in the paper): the same dual-quaternion θ and d and the same magnitude, but
-  always positive, without Eq. 9's sign rule. Eq. 9 punishes a step that does not improve by
-  −η·tanh(...), which is largest *near* the target (−η at it) and small far away, so an agent that
-  cannot improve every step does best by keeping away; the dense form pays most for being at the
-  target and never pays for ending an episode early.
+      r_t = +η·tanh(1 / E(t))   if θ and d both shrank
+      r_t = −η·tanh(1 / E(t))   otherwise.
+
+  "Shrank" means by more than ``improvement_tolerance`` (θ in rad, d in the representation's
+  length unit): a step that does not move the tool (an IK refusal, a blocked arm) otherwise makes
+  the sign a coin flip on physics jitter. With the tolerance at 0 this is Eq. 9 to the letter.
+- ``progress`` (ours): r_t = k·(E(t−1) − E(t)), potential-based shaping (Ng, Harada & Russell
+  1999) with potential −k·E. An episode's undiscounted return is k·(E(0) − E(T)): the reduction of
+  the weighted final error that Table III measures. Standing still earns 0, not a lottery, and
+  ending an episode early never pays more than finishing the approach.
 
 Poses are given in one common frame (the robot base frame in the env): positions in metres,
-quaternions in PyBullet's (x, y, z, w) order. These are pure functions; the env keeps the
+quaternions in PyBullet's (x, y, z, w) order. These are pure functions; the task keeps the
 previous errors.
 """
 
@@ -33,14 +37,14 @@ from collections.abc import Callable
 import numpy as np
 
 from dqpipe import dq
-from dqpipe.config import REWARDS, RewardParams
+from dqpipe.config import REWARD_FORMS, REWARDS, RewardParams
 from dqpipe.errors import ConfigError
 from dqpipe.euler import euler_distance, linear_distance
 
 
 @dataclasses.dataclass(frozen=True)
 class PoseError:
-    """The (θ, d) pair one reward measures: θ in radians, d in its reward's length unit."""
+    """The (θ, d) pair one representation measures: θ in radians, d in its length unit."""
 
     theta: float
     d: float
@@ -59,57 +63,66 @@ def euler_error(tcp_position, tcp_quat_xyzw, target_position, target_quat_xyzw) 
     )
 
 
-@dataclasses.dataclass(frozen=True)
-class RewardSpec:
-    """A reward: how it measures (θ, d), and whether Eq. 9's sign rule applies."""
-
-    measure: Callable[..., PoseError]
-    signed: bool
-
-
-REWARD_SPECS: dict[str, RewardSpec] = {
-    "dq": RewardSpec(dq_error, signed=True),
-    "euler": RewardSpec(euler_error, signed=True),
-    "dq_dense": RewardSpec(dq_error, signed=False),
-}
-assert tuple(REWARD_SPECS) == REWARDS
-
-
-def reward_spec(name: str) -> RewardSpec:
-    """The reward called ``name``; an unknown name raises ConfigError listing the valid ones."""
-    try:
-        return REWARD_SPECS[name]
-    except KeyError:
-        raise ConfigError(f"unknown reward {name!r}: use one of {', '.join(REWARD_SPECS)}") from None
+ERROR_MEASURES: dict[str, Callable[..., PoseError]] = {"dq": dq_error, "euler": euler_error}
+assert tuple(ERROR_MEASURES) == REWARDS
 
 
 def error_function(name: str) -> Callable[..., PoseError]:
-    """The error measure of reward ``name``; an unknown name raises ConfigError listing the valid ones."""
-    return reward_spec(name).measure
+    """The error measure of representation ``name``; an unknown name raises ConfigError listing the valid ones."""
+    try:
+        return ERROR_MEASURES[name]
+    except KeyError:
+        raise ConfigError(f"unknown reward {name!r}: use one of {', '.join(ERROR_MEASURES)}") from None
+
+
+def weighted_error(error: PoseError, params: RewardParams) -> float:
+    """E = λr·θ + λd·d (dimensionless): Eq. 9's denominator and the progress form's potential."""
+    return params.lambda_r * error.theta + params.lambda_d * error.d
 
 
 def magnitude(error: PoseError, params: RewardParams) -> float:
     """η·tanh(1 / (λr·θ + λd·d)), in (0, η]; equals η when θ = d = 0 (the limit, not a division by zero)."""
-    denominator = params.lambda_r * error.theta + params.lambda_d * error.d
+    denominator = weighted_error(error, params)
     if denominator <= 0.0:
         return params.eta
     return params.eta * float(np.tanh(1.0 / denominator))
 
 
-def reward(error: PoseError, previous: PoseError, params: RewardParams, *, rotation_controlled: bool = True,
-           signed: bool = True) -> float:
-    """Eq. 9: +magnitude when both θ and d shrank this step, −magnitude otherwise
-    (``signed=False``: +magnitude always, the ``dq_dense`` reward).
+def eq9(error: PoseError, previous: PoseError, params: RewardParams, *, rotation_controlled: bool = True) -> float:
+    """Eq. 9: +magnitude when both θ and d shrank by more than the tolerance, −magnitude otherwise.
 
     ``rotation_controlled=False`` (the env's ``position`` action space, where the orientation
-    is held fixed and θ cannot shrink) relaxes the θ condition to "did not grow"; with the
-    paper's strict condition every step of that action space would be negative.
+    is held fixed and θ cannot shrink) relaxes the θ condition to "did not grow by more than the
+    tolerance"; with the paper's strict condition every step of that action space would be negative.
     """
-    if not signed:
-        return magnitude(error, params)
+    tolerance = params.improvement_tolerance
     if rotation_controlled:
-        theta_ok = error.theta < previous.theta
+        theta_ok = error.theta < previous.theta - tolerance
     else:
-        theta_ok = error.theta <= previous.theta
-    sign = 1.0 if theta_ok and error.d < previous.d else -1.0
+        theta_ok = error.theta <= previous.theta + tolerance
+    sign = 1.0 if theta_ok and error.d < previous.d - tolerance else -1.0
     return sign * magnitude(error, params)
+
+
+def progress(error: PoseError, previous: PoseError, params: RewardParams, *, rotation_controlled: bool = True) -> float:
+    """k·(E(t−1) − E(t)): positive for a step that reduced the weighted error, 0 for standing still."""
+    del rotation_controlled  # a held orientation simply contributes no change
+    return params.progress_scale * (weighted_error(previous, params) - weighted_error(error, params))
+
+
+REWARD_FORM_FUNCTIONS: dict[str, Callable[..., float]] = {"eq9": eq9, "progress": progress}
+assert tuple(REWARD_FORM_FUNCTIONS) == REWARD_FORMS
+
+
+def reward_function(form: str) -> Callable[..., float]:
+    """The reward form called ``form``; an unknown name raises ConfigError listing the valid ones."""
+    try:
+        return REWARD_FORM_FUNCTIONS[form]
+    except KeyError:
+        raise ConfigError(f"unknown reward_form {form!r}: use one of {', '.join(REWARD_FORM_FUNCTIONS)}") from None
+
+
+def reward(error: PoseError, previous: PoseError, params: RewardParams, *, form: str = "eq9",
+           rotation_controlled: bool = True) -> float:
+    """The reward of one step from this step's and the last step's errors, in form ``form``."""
+    return reward_function(form)(error, previous, params, rotation_controlled=rotation_controlled)

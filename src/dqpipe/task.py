@@ -58,6 +58,8 @@ class EpisodeSpec:
     object_id: str
     position_xy_m: tuple[float, float]
     yaw_rad: float
+    reset_seed: int = 0
+    """Seeds the episode's other random draws (the home-joint noise) when it is replayed."""
 
 
 def load_catalogue(manifest_path: Path, object_ids) -> dict[str, ObjectInfo]:
@@ -101,12 +103,14 @@ def episode_list(seed: int, count: int, object_ids, spawn_center_xy_m, spawn_hal
 
     Objects are taken in turn (episode i uses ``object_ids[i % len]``) so every object is
     evaluated equally often; positions and yaws come from the seed.
+    Each episode's ``reset_seed`` (its home-joint noise) derives from the list's seed and its index.
     """
     rng = np.random.default_rng(seed)
     specs = []
     for index in range(count):
         spec = sample_episode(rng, object_ids, spawn_center_xy_m, spawn_half_extent_m)
-        specs.append(dataclasses.replace(spec, object_id=object_ids[index % len(object_ids)]))
+        reset_seed = int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
+        specs.append(dataclasses.replace(spec, object_id=object_ids[index % len(object_ids)], reset_seed=reset_seed))
     return specs
 
 

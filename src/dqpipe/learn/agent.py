@@ -60,6 +60,7 @@ from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.distributions import SquashedDiagGaussianDistribution
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import load_from_zip_file, recursive_setattr
 from stable_baselines3.common.torch_layers import create_mlp
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import get_device, polyak_update
@@ -73,6 +74,8 @@ from dqpipe.learn.encoder import DEFAULT_KERNEL_SIZES, DEFAULT_STRIDES, ImageEnc
 IMAGES_KEY = "images"
 PRIVILEGED_KEYS = ("target",)
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SB3's SAC bounds
+AUX_POSITION_SCALE = 10.0  # the aux head predicts the target position in decimetres: spreads ~ the rotation columns'
+WARMUPS = ("random", "oracle", "policy")
 
 
 @functools.lru_cache(maxsize=None)
@@ -165,6 +168,10 @@ class SharedEncoderSACPolicy(BasePolicy):
     :param channels_last: NHWC activations in the encoder.
     :param target_encoder: ``"online"`` (no_grad online encoder for next-state features) or ``"polyak"``
         (a Polyak-averaged encoder copy, ``encoder_tau``).
+    :param actor_sees_target: the actor also reads the privileged ``"target"`` (the state-based check).
+    :param aux_target: an auxiliary linear head on the image features that regresses the privileged
+        ``"target"`` pose; its loss trains the encoder beside the critic's, so the features must
+        locate the object (Pinto et al. 2017's state-predicting bottleneck).
     """
 
     def __init__(
@@ -185,6 +192,8 @@ class SharedEncoderSACPolicy(BasePolicy):
         optimizer_kwargs: dict[str, Any] | None = None,
         use_sde: bool = False,
         encoder_kernel_sizes: Sequence[int] = DEFAULT_KERNEL_SIZES,
+        actor_sees_target: bool = False,
+        aux_target: bool = False,
     ):
         if use_sde:
             raise ValueError("SharedEncoderSACPolicy does not support gSDE (use_sde=True)")
@@ -212,8 +221,12 @@ class SharedEncoderSACPolicy(BasePolicy):
         self.n_critics = n_critics
 
         vector_keys = sorted(k for k in observation_space.spaces if k != IMAGES_KEY)
-        self.actor_keys = [k for k in vector_keys if k not in PRIVILEGED_KEYS]
-        self.critic_keys = self.actor_keys + ([k for k in vector_keys if k in PRIVILEGED_KEYS] if asymmetric else [])
+        privileged = [k for k in vector_keys if k in PRIVILEGED_KEYS]
+        if (actor_sees_target or aux_target) and not privileged:
+            raise ValueError("actor_sees_target and aux_target need the privileged 'target' key in the observation")
+        self.actor_sees_target, self.aux_target = actor_sees_target, aux_target
+        self.actor_keys = [k for k in vector_keys if k not in PRIVILEGED_KEYS] + (privileged if actor_sees_target else [])
+        self.critic_keys = list(dict.fromkeys(self.actor_keys + (privileged if asymmetric else [])))
 
         def width(keys: list[str]) -> int:
             return features_dim + sum(int(np.prod(observation_space.spaces[k].shape)) for k in keys)
@@ -241,10 +254,15 @@ class SharedEncoderSACPolicy(BasePolicy):
             self.encoder_target.load_state_dict(self.encoder.state_dict())
             self.encoder_target.requires_grad_(False)
 
+        self.aux_head: nn.Linear | None = None
+        if aux_target:
+            self.aux_head = nn.Linear(features_dim, int(np.prod(observation_space.spaces["target"].shape)))
+
         lr = lr_schedule(1)
         self.actor.optimizer = self.optimizer_class(self.actor.parameters(), lr=lr, **self.optimizer_kwargs)
+        aux_parameters = [*self.aux_head.parameters()] if self.aux_head is not None else []
         self.critic.optimizer = self.optimizer_class(
-            [*self.encoder.parameters(), *self.critic.parameters()], lr=lr, **self.optimizer_kwargs
+            [*self.encoder.parameters(), *self.critic.parameters(), *aux_parameters], lr=lr, **self.optimizer_kwargs
         )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -261,6 +279,8 @@ class SharedEncoderSACPolicy(BasePolicy):
             channels_last=self.channels_last,
             target_encoder=self.target_encoder,
             n_critics=self.n_critics,
+            actor_sees_target=self.actor_sees_target,
+            aux_target=self.aux_target,
             optimizer_class=self.optimizer_class,
             optimizer_kwargs=self.optimizer_kwargs,
             lr_schedule=self._dummy_schedule,  # type: ignore[attr-defined]
@@ -284,6 +304,14 @@ class SharedEncoderSACPolicy(BasePolicy):
     def critic_input(self, features: th.Tensor, obs: dict[str, th.Tensor]) -> th.Tensor:
         return th.cat([features, *(obs[k].float().flatten(1) for k in self.critic_keys)], dim=1)
 
+    def aux_loss(self, features: th.Tensor, obs: dict[str, th.Tensor]) -> th.Tensor:
+        """MSE of the aux head's target-pose estimate, position in decimetres (AUX_POSITION_SCALE) so that
+        it weighs like the unit rotation columns."""
+        target = obs["target"].float().flatten(1)
+        scale = th.ones_like(target[:1])
+        scale[:, :3] = AUX_POSITION_SCALE
+        return F.mse_loss(self.aux_head(features), target * scale)
+
     def forward(self, obs: dict[str, th.Tensor], deterministic: bool = False) -> th.Tensor:
         return self._predict(obs, deterministic=deterministic)
 
@@ -304,6 +332,11 @@ class ImageSAC(SAC):
     :param encoder_pass: ``"split"`` or ``"joint"`` (see the module docstring).
     :param encoder_tau: Polyak coefficient of the encoder copy when the policy's
         ``target_encoder="polyak"``.
+    :param aux_weight: weight of the policy's aux-head loss (``aux_target``) beside the critic loss.
+    :param warmup: the behaviour policy of the first ``learning_starts`` steps: ``"random"`` (SB3's
+        uniform actions), ``"oracle"`` (the env's ``oracle_action`` plus Gaussian noise of std
+        ``warmup_noise``: demonstrations in the replay buffer) or ``"policy"`` (the current actor,
+        sampled: fine-tuning fills the buffer with its own behaviour before updating).
     Other arguments are SB3's ``SAC``'s; ``policy`` defaults to ``SharedEncoderSACPolicy``.
     """
 
@@ -317,14 +350,55 @@ class ImageSAC(SAC):
         augment_pad: int = 4,
         encoder_pass: Literal["split", "joint"] = "split",
         encoder_tau: float = 0.05,
+        aux_weight: float = 1.0,
+        warmup: str = "random",
+        warmup_noise: float = 0.3,
         **kwargs: Any,
     ):
         if encoder_pass not in ("split", "joint"):
             raise ValueError(f"encoder_pass must be 'split' or 'joint', got {encoder_pass!r}")
+        if warmup not in WARMUPS:
+            raise ValueError(f"warmup must be one of {', '.join(WARMUPS)}, got {warmup!r}")
+        self.aux_weight = aux_weight
+        self.warmup, self.warmup_noise = warmup, warmup_noise
+        self._warmup_rng = np.random.default_rng(kwargs.get("seed"))
         self.augment_pad = augment_pad
         self.encoder_pass = encoder_pass
         self.encoder_tau = encoder_tau
         super().__init__(policy, env, *args, **kwargs)  # type: ignore[arg-type]
+
+    def _sample_action(self, learning_starts: int, action_noise=None, n_envs: int = 1):
+        if self.num_timesteps >= learning_starts or self.warmup == "random":
+            return super()._sample_action(learning_starts, action_noise, n_envs)
+        if self.warmup == "oracle":
+            actions = np.asarray(self.env.env_method("oracle_action"), dtype=np.float64)
+            actions = actions + self._warmup_rng.normal(0.0, self.warmup_noise, actions.shape)
+        else:
+            actions, _ = self.predict(self._last_obs, deterministic=False)
+        actions = np.clip(actions, -1.0, 1.0).astype(np.float32)
+        return actions, actions
+
+    pending_updates = 0
+    """Gradient steps SB3's loop owed when the checkpoint this model resumed from was taken (it
+    checkpoints inside a rollout, before that rollout's update): made before collecting anything new,
+    so a resumed run makes the same next update as an uninterrupted one."""
+
+    def apply_pending_updates(self) -> None:
+        if self.pending_updates:
+            steps, self.pending_updates = self.pending_updates, 0
+            self.train(gradient_steps=steps, batch_size=self.batch_size)
+
+    def collect_rollouts(self, *args, **kwargs):
+        self.apply_pending_updates()
+        return super().collect_rollouts(*args, **kwargs)
+
+    def load_training_state(self, path: str) -> None:
+        """Load everything ``save`` wrote that shapes the next update: the networks, the optimizers and
+        the entropy coefficient (SB3's ``set_parameters`` leaves ``log_ent_coef`` at its initial value)."""
+        _, parameters, tensors = load_from_zip_file(path, device=self.device)
+        self.set_parameters(parameters, exact_match=True, device=self.device)
+        for name, value in (tensors or {}).items():
+            recursive_setattr(self, f"{name}.data", value.data)
 
     def _encode_batch(
         self, obs_images: th.Tensor, next_images: th.Tensor, shift_pad: int = 0
@@ -378,7 +452,7 @@ class ImageSAC(SAC):
         self._update_learning_rate(optimizers)
 
         shift_pad = self._buffer_shift_pad()
-        ent_coef_losses, ent_coefs, actor_losses, critic_losses = [], [], [], []
+        ent_coef_losses, ent_coefs, actor_losses, critic_losses, aux_losses = [], [], [], [], []
         for gradient_step in range(gradient_steps):
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
             discounts = data.discounts if data.discounts is not None else self.gamma
@@ -412,8 +486,13 @@ class ImageSAC(SAC):
             critic_loss = 0.5 * sum(F.mse_loss(q, target_q) for q in current_q)
             assert isinstance(critic_loss, th.Tensor)
             critic_losses.append(critic_loss.item())
+            encoder_loss = critic_loss
+            if self.policy.aux_head is not None:
+                aux_loss = self.policy.aux_loss(features, obs)
+                aux_losses.append(aux_loss.item())
+                encoder_loss = critic_loss + self.aux_weight * aux_loss
             self.critic.optimizer.zero_grad()
-            critic_loss.backward()  # trains the encoder and the Q heads
+            encoder_loss.backward()  # trains the encoder, the Q heads (and the aux head)
             self.critic.optimizer.step()
 
             actor_loss, _ = self.actor_loss(features, obs, ent_coef)
@@ -436,6 +515,8 @@ class ImageSAC(SAC):
         self.logger.record("train/critic_loss", np.mean(critic_losses))
         if ent_coef_losses:
             self.logger.record("train/ent_coef_loss", np.mean(ent_coef_losses))
+        if aux_losses:
+            self.logger.record("train/aux_loss", np.mean(aux_losses))
 
 
 def make_agent(
@@ -465,6 +546,10 @@ def make_agent(
     encoder_channels: int = 32,
     encoder_strides: Sequence[int] = DEFAULT_STRIDES,
     encoder_kernel_sizes: Sequence[int] = DEFAULT_KERNEL_SIZES,
+    encoder_signal: Literal["critic", "aux", "state"] = "critic",
+    aux_weight: float = 1.0,
+    warmup: str = "random",
+    warmup_noise: float = 0.3,
 ) -> ImageSAC:
     """An ``ImageSAC`` for a dqpipe env (one env; see the module docstring for the observation contract).
 
@@ -481,6 +566,9 @@ def make_agent(
         16×16 positions at 84×84.
     :param asymmetric: the critic also sees the privileged ``"target"`` pose when the env provides it.
     :param available_bytes: memory the buffer may use, for the guard (default: psutil's available).
+    :param encoder_signal: ``"critic"`` (the encoder learns from the critic loss only), ``"aux"`` (and from
+        an aux head regressing the privileged target pose) or ``"state"`` (the actor also reads the target).
+    :param aux_weight, warmup, warmup_noise: see ``ImageSAC``.
     """
     n_envs = env.num_envs if isinstance(env, VecEnv) else 1
     if n_envs != 1:
@@ -510,8 +598,13 @@ def make_agent(
             "encoder_channels": encoder_channels,
             "encoder_strides": tuple(encoder_strides),
             "encoder_kernel_sizes": tuple(encoder_kernel_sizes),
+            "actor_sees_target": encoder_signal == "state",
+            "aux_target": encoder_signal == "aux",
         },
         augment_pad=augment_pad if augment else 0,
+        aux_weight=aux_weight,
+        warmup=warmup,
+        warmup_noise=warmup_noise,
         encoder_pass=encoder_pass,
         tensorboard_log=tensorboard_log,
         verbose=verbose,

@@ -45,7 +45,8 @@ from dqpipe.learn.agent import ImageSAC, make_agent
 from dqpipe.task import episode_list
 
 STAGES = ("pretrain", "finetune")
-EPISODE_FIELDS = ("step", "episode", "return", "length", "object_id", "termination", "linear_error_m", "angle_error_rad")
+EPISODE_FIELDS = ("step", "episode", "return", "length", "object_id", "table_contacts", "knock_overs", "ik_failures",
+                  "linear_error_m", "angle_error_rad")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,12 +131,21 @@ class _TrainingCallback(BaseCallback):
                 self.run.episodes.append({
                     "step": self.num_timesteps, "episode": self.run.episode_count,
                     "return": episode.get("r"), "length": episode.get("l"),
-                    "object_id": info["object_id"], "termination": info.get("termination") or "truncated",
+                    "object_id": info["object_id"], **info["episode_events"],
                     "linear_error_m": info["linear_error_m"], "angle_error_rad": info["angle_error_rad"],
                 })
         if self.num_timesteps % self.run.section.eval_every == 0:
-            self.run.validate_and_checkpoint(self.num_timesteps)
+            self.validation_due = True
         return True
+
+    def _on_rollout_end(self) -> None:
+        # At a rollout's end, not at the step itself: SB3 stores a step's transition after the step's
+        # callback, and updates after the rollout. A checkpoint here holds every collected transition, and
+        # a resume makes the owed update first, so it continues exactly where the run stopped.
+        if getattr(self, "validation_due", False):
+            self.validation_due = False
+            pending = self.num_timesteps > self.model.learning_starts
+            self.run.validate_and_checkpoint(self.num_timesteps, update_pending=pending)
 
 
 class TrainingRun:
@@ -156,8 +166,19 @@ class TrainingRun:
     def _make_env(self) -> ReachEnv:
         return ReachEnv(
             reward=self.params.reward, object_ids=self.object_ids, params=self.params,
-            scene_dir=self.scene_dir, objects_manifest=self.objects_manifest, privileged=self.params.sac.asymmetric,
+            scene_dir=self.scene_dir, objects_manifest=self.objects_manifest, privileged=needs_target(self.params.sac),
         )
+
+    def _set_aside_stale_run(self) -> None:
+        """Move a previous run's outputs to ``<run_dir>.stale/`` (one generation kept) instead of deleting
+        them: one mistyped ``-S`` must not cost hours of training."""
+        stale = self.paths.run_dir.with_name(self.paths.run_dir.name + ".stale")
+        if self.paths.run_dir.exists() and any(self.paths.run_dir.iterdir()):
+            shutil.rmtree(stale, ignore_errors=True)
+            self.paths.run_dir.rename(stale)
+            print(f"{self.stage}: the previous run in {self.paths.run_dir} was moved to {stale}")
+        shutil.rmtree(self.paths.run_dir, ignore_errors=True)
+        shutil.rmtree(self.paths.metrics_dir, ignore_errors=True)
 
     def _resumable_state(self) -> dict | None:
         state_path = self.paths.checkpoint_dir / "state.json"
@@ -165,44 +186,64 @@ class TrainingRun:
             return None
         state = json.loads(state_path.read_text())
         if state.get("fingerprint") != self.fingerprint:
-            print(f"{self.stage}: the checkpoint in {self.paths.checkpoint_dir} is from other params or code: starting over")
+            print(f"{self.stage}: the checkpoint in {self.paths.checkpoint_dir} is from other params or code: starting over "
+                  "(the old run is kept beside it, in .stale)")
             return None
         return state
 
-    def run(self) -> dict:
+    def prepare(self) -> int:
+        """Build the envs and the agent, then restore the checkpoint (a resume) or the initial weights
+        (fine-tuning); return the steps already done. Every check runs before an old output is touched."""
         torch.set_num_threads(self.params.sac.torch_threads)
         sac = self.params.sac
         state = self._resumable_state()
-        if state is None:
-            shutil.rmtree(self.paths.run_dir, ignore_errors=True)
-            shutil.rmtree(self.paths.metrics_dir, ignore_errors=True)
-        self.paths.run_dir.mkdir(parents=True, exist_ok=True)
-        env = self._make_env()
+        self.env = env = self._make_env()
         self.validation_env = self._make_env()
         self.validation_specs = episode_list(
             self.params.evaluate.episode_seed + 1, self.section.eval_episodes, self.object_ids,
             self.params.scene.spawn_center_xy_m, self.params.scene.spawn_half_extent_m,
         )
+        fine_tuning = state is None and self.init_model is not None
+        # Every check (the replay buffer's memory guard among them) runs before any old output is touched.
         self.model = make_agent(
             env, learning_rate=sac.learning_rate, batch_size=sac.batch_size, buffer_size=sac.buffer_size,
-            learning_starts=sac.learning_starts, train_freq=sac.train_freq, gradient_steps=sac.gradient_steps,
+            # Fine-tuning continues a trained agent: no second random warm-up, only enough of its own
+            # transitions to fill a batch before the first update.
+            learning_starts=sac.batch_size if self.init_model is not None else sac.learning_starts,
+            warmup="policy" if self.init_model is not None else sac.warmup, warmup_noise=sac.warmup_noise,
+            train_freq=sac.train_freq, gradient_steps=sac.gradient_steps,
             gamma=sac.gamma, tau=sac.tau, device=sac.device, seed=self.params.seed, features_dim=sac.features_dim,
             augment=sac.augment, bf16={"auto": "auto", "bf16": True, "fp32": False}[sac.precision],
-            asymmetric=sac.asymmetric, tensorboard_log=str(self.paths.run_dir / "tb"),
+            asymmetric=sac.asymmetric, encoder_signal=sac.encoder, aux_weight=sac.aux_weight,
+            tensorboard_log=str(self.paths.run_dir / "tb"),
         )
+        if state is None:
+            self._set_aside_stale_run()
+        self.paths.run_dir.mkdir(parents=True, exist_ok=True)
         done_steps = 0
         if state is not None:
             done_steps = int(state["steps"])
-            self.model.set_parameters(str(self.paths.checkpoint_dir / "model.zip"), exact_match=True)
-            self.model.load_replay_buffer(str(self.paths.checkpoint_dir / "replay_buffer.pkl"))
+            checkpoint = self.paths.checkpoint_dir
+            self.model.load_training_state(str(checkpoint / "model.zip"))
+            self.model.load_replay_buffer(str(checkpoint / "replay_buffer.pkl"))
+            if (checkpoint / "rng.pt").exists():
+                torch.set_rng_state(torch.load(checkpoint / "rng.pt")["torch"])
             self.model.num_timesteps = done_steps
+            self.model.pending_updates = sac.gradient_steps if state.get("update_pending") else 0
             self.model._episode_num = self.episode_count = int(state["episodes"])
             self.best = state.get("best")
             print(f"{self.stage}: resuming from the checkpoint at step {done_steps} of {self.section.steps}")
-        elif self.init_model is not None:
-            self.model.set_parameters(str(self.init_model), exact_match=True)
+        elif fine_tuning:
+            self.model.load_training_state(str(self.init_model))
             if self.init_replay_buffer is not None:
                 self.model.load_replay_buffer(str(self.init_replay_buffer))
+        self.resumed = state is not None
+        return done_steps
+
+    def run(self) -> dict:
+        done_steps = self.prepare()
+        state = {"steps": done_steps} if self.resumed else None
+        env = self.env
         self.episodes = []
         self.episode_log = _CsvLog(self.paths.metrics_dir / "episodes.csv", EPISODE_FIELDS, resume=state is not None)
         self.validation_log = _CsvLog(self.paths.metrics_dir / "validation.csv", self._validation_fields(), resume=state is not None)
@@ -260,7 +301,7 @@ class TrainingRun:
             return True
         return (candidate["success_pose"], -candidate["linear_error_m"]) > (best["success_pose"], -best["linear_error_m"])
 
-    def validate_and_checkpoint(self, step: int) -> None:
+    def validate_and_checkpoint(self, step: int, update_pending: bool = False) -> None:
         self.last_validated = step
         result = self.validate(step)
         self.validation_log.append(result)
@@ -275,8 +316,10 @@ class TrainingRun:
         (checkpoint / "state.json").unlink(missing_ok=True)
         self.model.save(str(checkpoint / "model.zip"))
         self.model.save_replay_buffer(str(checkpoint / "replay_buffer.pkl"))
+        torch.save({"torch": torch.get_rng_state()}, checkpoint / "rng.pt")
         write_json_atomic(checkpoint / "state.json", {
             "fingerprint": self.fingerprint, "steps": step, "episodes": self.episode_count, "best": self.best,
+            "update_pending": update_pending,
         })
         started, first_step = getattr(self, "_clock", (time.perf_counter(), step))
         rate = (step - first_step) / max(time.perf_counter() - started, 1e-9)
@@ -284,6 +327,12 @@ class TrainingRun:
         print(f"{self.stage}: step {step}/{self.section.steps} ({rate:.1f} steps/s, ETA {eta / 60:.0f} min): "
               f"validation success_pose {result['success_pose']:.2f}, "
               f"final error {result['linear_error_m'] * 1000:.1f} mm / {result['angle_error_rad']:.3f} rad", flush=True)
+
+
+def needs_target(sac) -> bool:
+    """Whether the env must give the privileged target pose: for an asymmetric critic, the aux head or
+    the state-based check."""
+    return sac.asymmetric or sac.encoder in ("aux", "state")
 
 
 def pretrained_inputs(pretrain_dir: Path, keep_replay_buffer: bool) -> tuple[Path, Path | None]:

@@ -60,7 +60,7 @@ class Arm:
         flange_to_tcp: np.ndarray,
         *,
         max_torque_nm: Sequence[float] = UR5E_PEAK_TORQUE_NM,
-        position_gain: float = 0.3,
+        position_gain: float = 0.2,
     ):
         self.world = world
         self.client_id = world.client_id
@@ -103,12 +103,14 @@ class Arm:
         base_from_tcp = kinematics.URDF_BASE_LINK_FROM_DH_BASE @ kinematics.forward(q, tool=self.dh6_from_tcp)
         return matrix_pose(base_from_tcp)
 
-    def inverse(self, position, quat_xyzw, q_current: Sequence[float]) -> np.ndarray | None:
+    def inverse(self, position, quat_xyzw, q_current: Sequence[float], *,
+                max_joint_step_rad: float | None = None) -> np.ndarray | None:
         """Joint angles putting the TCP at (position, quat_xyzw) in the base frame, nearest ``q_current``.
 
-        Closed-form UR IK; None where the pose is out of reach.
+        Closed-form UR IK; None where the pose is out of reach, or where every solution moves a
+        joint more than ``max_joint_step_rad`` from ``q_current``.
         """
         dh_base_from_tcp = kinematics.invert_transform(kinematics.URDF_BASE_LINK_FROM_DH_BASE) @ pose_matrix(
             position, quat_xyzw
         )
-        return kinematics.inverse(dh_base_from_tcp, q_current, tool=self.dh6_from_tcp)
+        return kinematics.inverse(dh_base_from_tcp, q_current, tool=self.dh6_from_tcp, max_joint_step=max_joint_step_rad)

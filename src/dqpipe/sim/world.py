@@ -97,6 +97,7 @@ class World:
         self.time_step_s = float(time_step_s)
         self.table_id: int | None = None
         self.robot_id: int | None = None
+        self._dynamics: dict[int, tuple[float, tuple[float, float, float]]] = {}  # of bodies held static
 
         self.client_id: int = p.connect(p.DIRECT)
         self._closed = False
@@ -283,6 +284,7 @@ class World:
     def remove_body(self, body_id: int) -> None:
         """Remove a body from the world."""
         p.removeBody(body_id, physicsClientId=self.client_id)
+        self._dynamics.pop(body_id, None)
         if body_id == self.robot_id:
             self.robot_id = None
         if body_id == self.table_id:
@@ -372,6 +374,20 @@ class World:
             )
             for r in rows
         ]
+
+    def set_static(self, body_id: int, static: bool) -> None:
+        """Hold a body's root link in place (mass 0: PyBullet's static body; contacts cannot move it),
+        or give it back the mass and inertia it was loaded with."""
+        cid = self.client_id
+        if static:
+            if body_id not in self._dynamics:
+                mass, _, inertia, *_ = p.getDynamicsInfo(body_id, -1, physicsClientId=cid)
+                self._dynamics[body_id] = (mass, inertia)
+            p.changeDynamics(body_id, -1, mass=0.0, physicsClientId=cid)
+        elif body_id in self._dynamics:
+            mass, inertia = self._dynamics.pop(body_id)
+            p.changeDynamics(body_id, -1, mass=mass, localInertiaDiagonal=inertia, physicsClientId=cid)
+            p.resetBaseVelocity(body_id, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], physicsClientId=cid)
 
     def disable_collision(self, body_a: int, body_b: int, link_a: int = -1, link_b: int = -1) -> None:
         """Never collide this pair of links (-1: the root link)."""

@@ -1,0 +1,113 @@
+"""The learning ladder's first rung: stock stable-baselines3 ``SAC("MultiInputPolicy")`` on the state only.
+
+The env gives the TCP and target poses (``observation="state"``: no cameras rendered), the reward is
+``params.yaml``'s representation in the ``progress`` form (or ``--reward-form``), one update per env step.
+It proves that the env, the reward and SAC are coherent, and it is the upper bound the image agent is
+measured against. Validation every ``--eval-every`` steps on the evaluate stage's fixed episode list of
+the training objects; TCP-to-goal tracking is recorded for every training step.
+
+Run from the repository root after `dvc repro scene`:
+    python benchmarks/ladder_state_sac.py [--steps 16000] [--seed 1]
+Prints one JSON object (and writes it to ``--out`` if given).
+"""
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from stable_baselines3 import SAC  # noqa: E402
+from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
+
+from dqpipe.config import load_params  # noqa: E402
+from dqpipe.env import ReachEnv  # noqa: E402
+from dqpipe.evaluate import run_episodes, summarize_reach  # noqa: E402
+from dqpipe.task import episode_list  # noqa: E402
+
+
+class Ladder(BaseCallback):
+    def __init__(self, eval_env, specs, eval_every):
+        super().__init__()
+        self.eval_env, self.specs, self.eval_every = eval_env, specs, eval_every
+        self.validation, self.goal_errors_m, self.events = [], [], []
+
+    def _on_step(self) -> bool:
+        info = self.locals["infos"][0]
+        if self.locals["dones"][0]:
+            self.events.append(info["episode_events"])
+        goal = info["goal_position"]
+        if goal is not None:
+            self.goal_errors_m.append(float(np.linalg.norm(info["tcp_position"] - goal)))
+        if self.num_timesteps % self.eval_every == 0:
+            self.validation.append(validate(self.model, self.eval_env, self.specs, self.num_timesteps))
+            recent = self.events[-20:]
+            self.validation[-1]["training_events_per_episode"] = {
+                key: float(np.mean([e[key] for e in recent])) for key in recent[0]} if recent else {}
+            print(json.dumps(self.validation[-1]), flush=True)
+        return True
+
+
+def validate(model, env, specs, step) -> dict:
+    rows = run_episodes(env, lambda obs, _env: model.predict(obs, deterministic=True)[0], specs)
+    summary = summarize_reach(rows)
+    return {"step": step, "linear_error_m": summary["linear_error_m"]["mean"],
+            "angle_error_rad": summary["angle_error_rad"]["mean"], "success_20mm": summary["success_20mm"],
+            "ik_failures_per_episode": float(np.mean([r["ik_failures"] for r in rows]))}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--steps", type=int, default=16000)
+    parser.add_argument("--eval-every", type=int, default=2000)
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--reward-form", default="progress")
+    parser.add_argument("--learning-starts", type=int, default=1000)
+    parser.add_argument("--action-space", default=None, help="env.action_space override (pose | position)")
+    parser.add_argument("--out", default=None)
+    parser.add_argument("--save", default=None, help="save the trained model here")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    params = load_params()
+    params = dataclasses.replace(params, reward_form=args.reward_form)
+    if args.action_space:
+        params = dataclasses.replace(params, env=dataclasses.replace(params.env, action_space=args.action_space))
+    objects = params.objects.train
+    env = ReachEnv(object_ids=objects, params=params, observation="state")
+    eval_env = ReachEnv(object_ids=objects, params=params, observation="state")
+    specs = episode_list(params.evaluate.episode_seed, params.evaluate.episodes, objects,
+                         params.scene.spawn_center_xy_m, params.scene.spawn_half_extent_m)
+    model = SAC("MultiInputPolicy", env, seed=args.seed, learning_starts=args.learning_starts,
+                batch_size=params.sac.batch_size, gamma=params.sac.gamma, learning_rate=params.sac.learning_rate,
+                train_freq=1, gradient_steps=1, device="cpu")
+    ladder = Ladder(eval_env, specs, args.eval_every)
+    started = time.perf_counter()
+    model.learn(args.steps, callback=ladder)
+    if args.save:
+        model.save(args.save)
+    errors = np.asarray(ladder.goal_errors_m)
+    final = ladder.validation[-1]
+    result = {
+        "benchmark": "ladder_state_sac", "learner": "stable-baselines3 SAC MultiInputPolicy, state only",
+        "reward": params.reward, "reward_form": args.reward_form, "seed": args.seed, "steps": args.steps,
+        "episodes": len(specs), "wall_s": round(time.perf_counter() - started, 1),
+        "validation": ladder.validation,
+        "final_linear_error_m": final["linear_error_m"], "final_angle_error_rad": final["angle_error_rad"],
+        "best_linear_error_m": min(v["linear_error_m"] for v in ladder.validation),
+        "tracking": {"steps": int(errors.size), "within_5mm": float(np.mean(errors < 0.005)),
+                     "max_m": float(errors.max())},
+        "target": {"final_linear_error_m": 0.01, "tracking_max_m": 0.05},
+    }
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.out:
+        with open(args.out, "w") as handle:
+            handle.write(text + "\n")
+
+
+if __name__ == "__main__":
+    main()

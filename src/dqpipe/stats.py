@@ -1,0 +1,57 @@
+"""Statistics of episode rows: means with t-intervals, rates, per-object summaries.
+
+Shared by ``evaluate`` (which runs episodes) and ``report`` (which reads metrics files and never
+imports the simulator). Rows are dicts with the keys ``dqpipe.evaluate.run_episode`` writes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from scipy import stats
+
+
+def success_key(threshold_m: float) -> str:
+    """The row key of success at a distance threshold (metres): ``success_20mm`` for 0.02."""
+    return f"success_{round(threshold_m * 1000)}mm"
+
+
+def interval(values: Sequence[float], confidence: float = 0.95) -> dict:
+    """Mean, sample standard deviation, the t-interval of the mean (``ci95_low``/``ci95_high``) and ``n``."""
+    values = np.asarray(values, dtype=np.float64)
+    n = len(values)
+    mean = float(values.mean()) if n else math.nan
+    std = float(values.std(ddof=1)) if n > 1 else 0.0
+    half = float(stats.t.ppf(0.5 + confidence / 2, n - 1) * std / math.sqrt(n)) if n > 1 else 0.0
+    return {"mean": mean, "std": std, "ci95_low": mean - half, "ci95_high": mean + half, "n": n}
+
+
+def rate(flags: Sequence[bool]) -> float:
+    return float(np.mean(np.asarray(flags, dtype=np.float64))) if len(flags) else math.nan
+
+
+def summarize_reach(rows: Sequence[dict]) -> dict:
+    """Means with intervals of the errors and the return; success rates."""
+    summary = {key: interval([r[key] for r in rows]) for key in ("linear_error_m", "angle_error_rad", "euler_error_rad", "return")}
+    for key in sorted({k for r in rows for k in r if k.startswith("success_")}):
+        summary[key] = rate([r[key] for r in rows])
+    return summary
+
+
+def summarize(rows: Sequence[dict]) -> dict:
+    """Reach and (where run) grasp summaries of a list of episodes."""
+    out = {"reach": summarize_reach(rows)}
+    if rows and "grasp_success" in rows[0]:
+        out["grasp"] = {"success_rate": rate([r["grasp_success"] for r in rows])}
+    return out
+
+
+def summarize_per_object(rows: Sequence[dict]) -> dict:
+    """:func:`summarize` for each object, with its episode count."""
+    return {
+        object_id: {"episodes": len(subset), **summarize(subset)}
+        for object_id in sorted({r["object_id"] for r in rows})
+        for subset in [[r for r in rows if r["object_id"] == object_id]]
+    }
