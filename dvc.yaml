@@ -4,8 +4,14 @@ stages:
     cmd: python stages/fetch.py
     deps:
       - stages/fetch.py
-      - src/dqpipe/assets/fetch.py
+      - src/dqpipe/__init__.py
+      - src/dqpipe/assets/__init__.py
       - src/dqpipe/assets/catalogue.py
+      - src/dqpipe/assets/fetch.py
+      - src/dqpipe/cli.py
+      - src/dqpipe/config.py
+      - src/dqpipe/errors.py
+      - src/dqpipe/io.py
       - src/dqpipe/assets/ycb_objects.csv
     params:
       - assets
@@ -17,7 +23,14 @@ stages:
     cmd: python stages/convert.py
     deps:
       - stages/convert.py
+      - src/dqpipe/__init__.py
+      - src/dqpipe/assets/__init__.py
+      - src/dqpipe/assets/catalogue.py
       - src/dqpipe/assets/ycb.py
+      - src/dqpipe/cli.py
+      - src/dqpipe/config.py
+      - src/dqpipe/errors.py
+      - src/dqpipe/io.py
       - data/ycb/raw
     params:
       - objects
@@ -29,12 +42,23 @@ stages:
     cmd: python stages/scene.py
     deps:
       - stages/scene.py
-      - src/dqpipe/scene.py
+      - src/dqpipe/__init__.py
+      - src/dqpipe/assets/__init__.py
+      - src/dqpipe/assets/catalogue.py
       - src/dqpipe/assets/robot.py
+      - src/dqpipe/cli.py
+      - src/dqpipe/config.py
+      - src/dqpipe/dq.py
       - src/dqpipe/env.py
-      - src/dqpipe/task.py
+      - src/dqpipe/errors.py
+      - src/dqpipe/euler.py
+      - src/dqpipe/io.py
       - src/dqpipe/kinematics.py
+      - src/dqpipe/oracle.py
+      - src/dqpipe/rewards.py
+      - src/dqpipe/scene.py
       - src/dqpipe/sim
+      - src/dqpipe/task.py
       - data/robotiq/raw
       - data/ycb/objects
       - data/ycb/objects.json
@@ -50,15 +74,25 @@ stages:
     cmd: python stages/pretrain.py
     deps:
       - stages/pretrain.py
-      - src/dqpipe/learn
-      - src/dqpipe/env.py
-      - src/dqpipe/rewards.py
+      - src/dqpipe/__init__.py
+      - src/dqpipe/assets/__init__.py
+      - src/dqpipe/assets/catalogue.py
+      - src/dqpipe/cli.py
+      - src/dqpipe/config.py
       - src/dqpipe/dq.py
+      - src/dqpipe/env.py
+      - src/dqpipe/errors.py
       - src/dqpipe/euler.py
-      - src/dqpipe/task.py
-      - src/dqpipe/oracle.py
       - src/dqpipe/evaluate.py
+      - src/dqpipe/io.py
+      - src/dqpipe/kinematics.py
+      - src/dqpipe/learn
+      - src/dqpipe/manipulation.py
+      - src/dqpipe/oracle.py
+      - src/dqpipe/rewards.py
       - src/dqpipe/sim
+      - src/dqpipe/stats.py
+      - src/dqpipe/task.py
       - data/scene
       - data/ycb/objects
       - data/ycb/objects.json
@@ -96,15 +130,25 @@ stages:
     cmd: python stages/finetune.py
     deps:
       - stages/finetune.py
-      - src/dqpipe/learn
-      - src/dqpipe/env.py
-      - src/dqpipe/rewards.py
+      - src/dqpipe/__init__.py
+      - src/dqpipe/assets/__init__.py
+      - src/dqpipe/assets/catalogue.py
+      - src/dqpipe/cli.py
+      - src/dqpipe/config.py
       - src/dqpipe/dq.py
+      - src/dqpipe/env.py
+      - src/dqpipe/errors.py
       - src/dqpipe/euler.py
-      - src/dqpipe/task.py
-      - src/dqpipe/oracle.py
       - src/dqpipe/evaluate.py
+      - src/dqpipe/io.py
+      - src/dqpipe/kinematics.py
+      - src/dqpipe/learn
+      - src/dqpipe/manipulation.py
+      - src/dqpipe/oracle.py
+      - src/dqpipe/rewards.py
       - src/dqpipe/sim
+      - src/dqpipe/stats.py
+      - src/dqpipe/task.py
       - data/scene
       - data/ycb/objects
       - data/ycb/objects.json
@@ -142,14 +186,29 @@ stages:
     cmd: python stages/evaluate.py
     deps:
       - stages/evaluate.py
-      - src/dqpipe/evaluate.py
-      - src/dqpipe/manipulation.py
-      - src/dqpipe/tables.py
+      - src/dqpipe/__init__.py
+      - src/dqpipe/assets/__init__.py
+      - src/dqpipe/assets/catalogue.py
+      - src/dqpipe/cli.py
+      - src/dqpipe/config.py
+      - src/dqpipe/dq.py
       - src/dqpipe/env.py
-      - src/dqpipe/task.py
-      - src/dqpipe/oracle.py
+      - src/dqpipe/errors.py
+      - src/dqpipe/euler.py
+      - src/dqpipe/evaluate.py
+      - src/dqpipe/io.py
+      - src/dqpipe/kinematics.py
+      - src/dqpipe/learn/__init__.py
       - src/dqpipe/learn/agent.py
+      - src/dqpipe/learn/buffer.py
+      - src/dqpipe/learn/encoder.py
+      - src/dqpipe/manipulation.py
+      - src/dqpipe/oracle.py
+      - src/dqpipe/rewards.py
       - src/dqpipe/sim
+      - src/dqpipe/stats.py
+      - src/dqpipe/tables.py
+      - src/dqpipe/task.py
       - data/scene
       - data/ycb/objects
       - data/ycb/objects.json
@@ -176,7 +235,15 @@ stages:
     cmd: python stages/report.py
     deps:
       - stages/report.py
+      - src/dqpipe/__init__.py
+      - src/dqpipe/assets/__init__.py
+      - src/dqpipe/assets/catalogue.py
+      - src/dqpipe/cli.py
+      - src/dqpipe/config.py
+      - src/dqpipe/errors.py
+      - src/dqpipe/io.py
       - src/dqpipe/report.py
+      - src/dqpipe/stats.py
       - metrics/eval.json
       - metrics/eval_per_object.json
       - metrics/pretrain/episodes.csv

@@ -96,6 +96,7 @@ sac:
   aux_weight: 1.0                    # weight of the aux head's loss beside the critic loss
   warmup: random                     # the first learning_starts steps: random actions | oracle (noisy demonstrations)
   warmup_noise: 0.3                  # std of the Gaussian noise on the oracle's warm-up actions
+  initial_ent_coef: 1.0              # SAC's α at the start, then auto-tuned (SB3's default: 1)
 
 pretrain:
   steps: 43500

@@ -19,7 +19,10 @@ import time
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
+from gymnasium import spaces  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
 import torch  # noqa: E402
 from stable_baselines3 import SAC  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
@@ -30,10 +33,27 @@ from dqpipe.evaluate import run_episodes, summarize_reach  # noqa: E402
 from dqpipe.task import episode_list  # noqa: E402
 
 
+class RelativeTarget(gym.ObservationWrapper):
+    """Adds ``error``: the target's position relative to the TCP (dm) and the rotation from the TCP to the
+    target (rotation vector, rad), both in the base frame: the same state, in the frame a reach acts in."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.observation_space = spaces.Dict({**env.observation_space.spaces,
+                                              "error": spaces.Box(-np.inf, np.inf, (6,), np.float32)})
+
+    def observation(self, observation):
+        env = self.env.unwrapped
+        tcp, quat = env.arm.tcp_pose()
+        rotvec = (Rotation.from_quat(env.target_quat_xyzw) * Rotation.from_quat(quat).inv()).as_rotvec()
+        error = np.concatenate([10.0 * (env.target_position - tcp), rotvec]).astype(np.float32)
+        return {**observation, "error": error}
+
+
 class Ladder(BaseCallback):
-    def __init__(self, eval_env, specs, eval_every):
+    def __init__(self, eval_env, specs, eval_every, offset=0):
         super().__init__()
-        self.eval_env, self.specs, self.eval_every = eval_env, specs, eval_every
+        self.eval_env, self.specs, self.eval_every, self.offset = eval_env, specs, eval_every, offset
         self.validation, self.goal_errors_m, self.events = [], [], []
 
     def _on_step(self) -> bool:
@@ -43,13 +63,29 @@ class Ladder(BaseCallback):
         goal = info["goal_position"]
         if goal is not None:
             self.goal_errors_m.append(float(np.linalg.norm(info["tcp_position"] - goal)))
-        if self.num_timesteps % self.eval_every == 0:
-            self.validation.append(validate(self.model, self.eval_env, self.specs, self.num_timesteps))
+        step = self.num_timesteps + self.offset  # env steps, the oracle's warm-up included
+        if step % self.eval_every == 0:
+            self.validation.append(validate(self.model, self.eval_env, self.specs, step))
             recent = self.events[-20:]
             self.validation[-1]["training_events_per_episode"] = {
                 key: float(np.mean([e[key] for e in recent])) for key in recent[0]} if recent else {}
             print(json.dumps(self.validation[-1]), flush=True)
         return True
+
+
+def prefill_with_oracle(model, env, steps, noise, seed) -> None:
+    """Demonstrations: ``steps`` transitions of the scripted oracle with Gaussian action noise."""
+    rng = np.random.default_rng(seed)
+    observation, _ = env.reset(seed=seed)
+    for _ in range(steps):
+        action = np.clip(env.unwrapped.oracle_action() + rng.normal(0.0, noise, 6), -1, 1).astype(np.float32)
+        next_observation, reward, terminated, truncated, info = env.step(action)
+        batch = lambda o: {k: v[None] for k, v in o.items()}  # noqa: E731
+        model.replay_buffer.add(batch(observation), batch(next_observation), action[None], np.array([reward]),
+                                np.array([terminated or truncated]), [{"TimeLimit.truncated": truncated and not terminated}])
+        observation = next_observation
+        if terminated or truncated:
+            observation, _ = env.reset()
 
 
 def validate(model, env, specs, step) -> dict:
@@ -67,6 +103,11 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--reward-form", default="progress")
     parser.add_argument("--learning-starts", type=int, default=1000)
+    parser.add_argument("--oracle-warmup", type=int, default=0,
+                        help="fill the replay buffer with this many steps of the noisy oracle first (they count in --steps)")
+    parser.add_argument("--warmup-noise", type=float, default=0.3)
+    parser.add_argument("--relative", action="store_true", help="add the target relative to the TCP to the state")
+    parser.add_argument("--ent-coef", default="auto", help="SB3's ent_coef: auto (initial α 1) or auto_<initial α>")
     parser.add_argument("--action-space", default=None, help="env.action_space override (pose | position)")
     parser.add_argument("--out", default=None)
     parser.add_argument("--save", default=None, help="save the trained model here")
@@ -79,21 +120,26 @@ def main() -> None:
     objects = params.objects.train
     env = ReachEnv(object_ids=objects, params=params, observation="state")
     eval_env = ReachEnv(object_ids=objects, params=params, observation="state")
+    if args.relative:
+        env, eval_env = RelativeTarget(env), RelativeTarget(eval_env)
     specs = episode_list(params.evaluate.episode_seed, params.evaluate.episodes, objects,
                          params.scene.spawn_center_xy_m, params.scene.spawn_half_extent_m)
     model = SAC("MultiInputPolicy", env, seed=args.seed, learning_starts=args.learning_starts,
                 batch_size=params.sac.batch_size, gamma=params.sac.gamma, learning_rate=params.sac.learning_rate,
-                train_freq=1, gradient_steps=1, device="cpu")
-    ladder = Ladder(eval_env, specs, args.eval_every)
+                train_freq=1, gradient_steps=1, ent_coef=args.ent_coef, device="cpu")
+    ladder = Ladder(eval_env, specs, args.eval_every, offset=args.oracle_warmup)
     started = time.perf_counter()
-    model.learn(args.steps, callback=ladder)
+    if args.oracle_warmup:
+        prefill_with_oracle(model, env, args.oracle_warmup, args.warmup_noise, args.seed)
+        model.learning_starts = 0
+    model.learn(args.steps - args.oracle_warmup, callback=ladder)
     if args.save:
         model.save(args.save)
     errors = np.asarray(ladder.goal_errors_m)
     final = ladder.validation[-1]
     result = {
         "benchmark": "ladder_state_sac", "learner": "stable-baselines3 SAC MultiInputPolicy, state only",
-        "reward": params.reward, "reward_form": args.reward_form, "seed": args.seed, "steps": args.steps,
+        "reward": params.reward, "reward_form": args.reward_form, "ent_coef": args.ent_coef, "relative": args.relative, "oracle_warmup": args.oracle_warmup, "seed": args.seed, "steps": args.steps,
         "episodes": len(specs), "wall_s": round(time.perf_counter() - started, 1),
         "validation": ladder.validation,
         "final_linear_error_m": final["linear_error_m"], "final_angle_error_rad": final["angle_error_rad"],

@@ -16,7 +16,8 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.mark.parametrize(
     "assignment, message",
     [
-        ("reward=typo", "reward='typo' is not valid: use one of dq, euler, dq_dense"),
+        ("reward=typo", "reward='typo' is not valid: use one of dq, euler"),
+        ("reward_form=typo", "reward_form='typo' is not valid: use one of eq9, progress"),
         ("seed=one", "seed must be an integer, got 'one'"),
         ("objects.pretrain=999_no_such_object", "unknown YCB object id '999_no_such_object' in objects: valid ids are 002_master_chef_can"),
         ("pretrain.steps=-10", "pretrain.steps=-10 must be > 0"),

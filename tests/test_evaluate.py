@@ -44,7 +44,11 @@ def test_evaluation_writes_every_documented_key(tiny_model, scene_assets, tmp_pa
     top_level_params = set(dataclasses.asdict(params))
     assert not set(metrics) & top_level_params
     assert metrics["run"]["reward"] == params.reward and metrics["run"]["seed"] == params.seed
-    for section in (metrics, metrics["held_out"], metrics["oracle"], metrics["held_out"]["oracle"]):
+    sections = [metrics, metrics["held_out"], metrics["oracle"], metrics["held_out"]["oracle"],
+                metrics["ablation"]["shuffled_images"]]
+    sections += [split["baselines"][name] for split in (metrics, metrics["held_out"]) for name in ("do_nothing", "blind")]
+    assert "ablation" not in metrics["held_out"]  # the camera check runs on the training objects
+    for section in sections:
         assert np.isfinite(section["reach"]["linear_error_m"]["mean"])
         assert np.isfinite(section["reach"]["angle_error_rad"]["mean"])
         assert 0.0 <= section["reach"]["success_20mm"] <= 1.0
@@ -53,7 +57,8 @@ def test_evaluation_writes_every_documented_key(tiny_model, scene_assets, tmp_pa
     assert set(per_object["train"]["agent"]) == {"061_foam_brick"}
     assert set(per_object["held_out"]["oracle"]) == {"005_tomato_soup_can"}
     assert per_object["train"]["agent"]["061_foam_brick"]["episodes"] == 4
-    assert len(rows) == 2 * 2 * 4  # (agent, oracle) × (train, held_out) × episodes
+    # (agent, oracle, do_nothing, blind) × (train, held_out) + shuffled_images on train, × episodes
+    assert len(rows) == (4 * 2 + 1) * 4
     path = tmp_path / "eval_episodes.csv"
     write_rows_csv(path, rows)
     with path.open() as handle:
@@ -62,6 +67,47 @@ def test_evaluation_writes_every_documented_key(tiny_model, scene_assets, tmp_pa
             "success_20mm", "grasp_success"} <= set(table[0])
     # The oracle is the reference: on the same episodes it is at least as close as this tiny agent.
     assert metrics["oracle"]["reach"]["linear_error_m"]["mean"] <= metrics["reach"]["linear_error_m"]["mean"]
+    assert len(metrics["blind_pose"]["position_m"]) == 3 and len(metrics["blind_pose"]["quat_xyzw"]) == 4
+
+
+def test_best_fixed_pose_is_the_geometric_median_and_orientation_medoid():
+    from scipy.spatial.transform import Rotation
+
+    from dqpipe.evaluate import best_fixed_pose
+
+    down = Rotation.from_euler("x", np.pi)
+    yaws = [0.0, 0.1, 0.2, 3.0]  # the outlier must not pull the medoid
+    targets = [(np.array([x, -0.5, 0.1]), (Rotation.from_euler("z", yaw) * down).as_quat())
+               for x, yaw in zip([0.0, 0.01, 0.02, 0.5], yaws)]
+    position, quat = best_fixed_pose(targets)
+    assert 0.01 <= position[0] <= 0.02 + 1e-6  # a median, not the mean (0.13)
+    assert position[1:] == pytest.approx([-0.5, 0.1], abs=1e-6)
+    assert np.allclose(np.abs(quat @ targets[1][1]), 1.0)
+
+
+def test_blind_and_do_nothing_baselines_read_no_target(env):
+    """Blind steers to one fixed pose whatever the episode; do-nothing stays home."""
+    from dqpipe.evaluate import do_nothing_policy, fixed_pose_policy
+
+    fixed = (np.array([0.0, -0.5, 0.15]), env.home_quat_xyzw)
+    ends = []
+    for spec in (EpisodeSpec("005_tomato_soup_can", (0.1, -0.6), 0.0), EpisodeSpec("061_foam_brick", (-0.1, -0.4), 1.0)):
+        row = run_episode(env, fixed_pose_policy(*fixed), spec)
+        ends.append(env.arm.tcp_pose()[0])
+        assert row["linear_error_m"] > 0.05
+    np.testing.assert_allclose(ends[0], ends[1], atol=0.002)
+    np.testing.assert_allclose(ends[0], fixed[0], atol=0.002)
+    start = env.reset(seed=0, options={"episode": EpisodeSpec("061_foam_brick", (0.0, -0.5), 0.0)})[1]["tcp_position"]
+    row = run_episode(env, do_nothing_policy, EpisodeSpec("061_foam_brick", (0.0, -0.5), 0.0))
+    np.testing.assert_allclose(env.arm.tcp_pose()[0], start, atol=0.003)
+
+
+def test_episode_lists_give_each_episode_its_own_reset_noise(small_params):
+    specs = episode_list(5, 6, small_params.objects.train, small_params.scene.spawn_center_xy_m,
+                         small_params.scene.spawn_half_extent_m)
+    assert len({spec.reset_seed for spec in specs}) == 6
+    assert specs == episode_list(5, 6, small_params.objects.train, small_params.scene.spawn_center_xy_m,
+                                 small_params.scene.spawn_half_extent_m)
 
 
 def test_episode_list_is_the_same_for_every_reward_and_seed(small_params):

@@ -52,3 +52,20 @@ def test_profile_refuses_new_keys_and_bad_values(params_copy, tmp_path):
 def test_cli_reports_one_line(params_copy, capsys):
     assert main(["nope", "--params", str(params_copy), "--profiles", str(ROOT / "profiles")]) == 2
     assert capsys.readouterr().err.count("\n") == 1
+
+
+@pytest.mark.parametrize("profile", sorted(p.stem for p in (ROOT / "profiles").glob("*.yaml")))
+def test_every_profile_changes_only_existing_params(params_copy, profile):
+    before = set(leaf_keys(yaml.safe_load(params_copy.read_text())))
+    apply_profile(ROOT / "profiles" / f"{profile}.yaml", params_copy)
+    assert set(leaf_keys(yaml.safe_load(params_copy.read_text()))) == before
+    load_params(params_copy)
+
+
+def test_profiles_stack_and_one_set_takes_several_assignments(params_copy):
+    """`profile short learn --set A=x B=y` (the README's form): both profiles, then both assignments."""
+    assert main(["short", "learn", "--params", str(params_copy), "--profiles", str(ROOT / "profiles"),
+                 "--set", "seed=3", "reward=euler"]) == 0
+    params = load_params(params_copy)
+    assert params.pretrain.steps == 12000 and params.reward_form == "progress" and params.sac.encoder == "aux"
+    assert params.seed == 3 and params.reward == "euler"

@@ -149,6 +149,8 @@ class SacParams:
     """The behaviour policy of the first ``learning_starts`` steps: uniform random actions, or the
     scripted oracle with Gaussian noise of std ``warmup_noise`` (demonstrations in the replay buffer)."""
     warmup_noise: float = dataclasses.field(metadata=_check(_non_negative))
+    initial_ent_coef: float = dataclasses.field(metadata=_check(_positive))
+    """SAC's entropy coefficient α at the start (then tuned to the target entropy); SB3's default is 1."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -34,7 +34,8 @@ REQUIRED_FILES = (
 JSON_KEYS = {
     "data/ycb/objects.json": ["objects"],
     "data/scene/scene.json": ["fk_max_error_m", "resting", "previews"],
-    "metrics/eval_per_object.json": ["train.agent", "train.oracle", "held_out.agent"],
+    "metrics/eval_per_object.json": ["train.agent", "train.oracle", "train.do_nothing", "train.blind",
+                                     "train.shuffled_images", "held_out.agent", "held_out.blind"],
     "metrics/pretrain/summary.json": ["steps", "best.success_pose", "best.linear_error_m"],
     "metrics/finetune/summary.json": ["steps", "best.success_pose", "best.linear_error_m"],
     "metrics/eval.json": [
@@ -54,6 +55,15 @@ JSON_KEYS = {
         "held_out.reach.angle_error_rad.mean",
         "held_out.reach.success_20mm",
         "held_out.grasp.success_rate",
+        "blind_pose.position_m",
+        "baselines.do_nothing.reach.linear_error_m.mean",
+        "baselines.blind.reach.linear_error_m.mean",
+        "baselines.blind.reach.angle_error_rad.mean",
+        "baselines.blind.grasp.success_rate",
+        "ablation.shuffled_images.reach.linear_error_m.mean",
+        "ablation.shuffled_images.reach.angle_error_rad.mean",
+        "held_out.baselines.do_nothing.reach.linear_error_m.mean",
+        "held_out.baselines.blind.reach.linear_error_m.mean",
     ],
 }
 

@@ -50,21 +50,23 @@ def parse_assignment(text: str) -> dict:
     return nested
 
 
-def apply_profile(profile_path: Path | None, params_path: Path, assignments: list[str] = ()) -> None:
-    """Merge a profile's overrides (if a profile is given), then ``KEY=VALUE`` assignments, into
-    ``params_path``. Written atomically, comments preserved, and only if the merged params are valid.
+def apply_profile(profile_path: Path | None | list[Path], params_path: Path, assignments: list[str] = ()) -> None:
+    """Merge profiles' overrides (in order; one path, a list, or None), then ``KEY=VALUE`` assignments,
+    into ``params_path``. Written atomically, comments preserved, and only if the merged params are valid.
     """
-    overrides = {}
-    if profile_path is not None:
-        if not profile_path.exists():
-            names = ", ".join(sorted(p.stem for p in profile_path.parent.glob("*.yaml"))) or "none"
-            raise ConfigError(f"profile {profile_path} not found: available profiles are {names}")
-        overrides = yaml.safe_load(profile_path.read_text()) or {}
+    paths = [] if profile_path is None else [profile_path] if isinstance(profile_path, Path) else list(profile_path)
+    profiles = []
+    for path in paths:
+        if not path.exists():
+            names = ", ".join(sorted(p.stem for p in path.parent.glob("*.yaml"))) or "none"
+            raise ConfigError(f"profile {path} not found: available profiles are {names}")
+        profiles.append(yaml.safe_load(path.read_text()) or {})
     round_trip = YAML()
     round_trip.preserve_quotes = True
     round_trip.indent(mapping=2, sequence=4, offset=2)
     document = round_trip.load(params_path.read_text())
-    merge_overrides(document, overrides)
+    for overrides in profiles:
+        merge_overrides(document, overrides)
     for assignment in assignments:
         merge_overrides(document, parse_assignment(assignment))
     buffer = io.StringIO()
@@ -76,15 +78,17 @@ def apply_profile(profile_path: Path | None, params_path: Path, assignments: lis
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="Apply a run profile (profiles/NAME.yaml) and/or KEY=VALUE assignments to params.yaml in place.")
-    parser.add_argument("name", nargs="?", help="profile name, e.g. ci (none: only the --set assignments)")
+    parser.add_argument("names", nargs="*", help="profile names, applied in order, e.g. short learn (none: only the --set assignments)")
     parser.add_argument("--profiles", default="profiles", type=Path)
     parser.add_argument("--params", default="params.yaml", type=Path)
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="one more override, e.g. seed=2")
+    parser.add_argument("--set", action="extend", nargs="+", default=[], metavar="KEY=VALUE",
+                        help="overrides, e.g. --set seed=2 reward=euler (or one --set each)")
     args = parser.parse_args(argv)
 
     def apply() -> None:
-        apply_profile(args.profiles / f"{args.name}.yaml" if args.name else None, args.params, args.set)
-        print(f"applied {f'profile {args.name}' if args.name else 'the assignments'} to {args.params} (undo: git checkout {args.params})")
+        apply_profile([args.profiles / f"{name}.yaml" for name in args.names], args.params, args.set)
+        what = f"profile {' + '.join(args.names)}" if args.names else "the assignments"
+        print(f"applied {what} to {args.params} (undo: git checkout {args.params})")
 
     return exit_status(apply)
 

@@ -735,8 +735,63 @@ def build_aggregate(runs: Sequence[RunMetrics], out_dir: Path, *, smoothing_wind
     return out_dir / "report.md"
 
 
+RUN_TABLE_COLUMNS = (
+    "run", "reward", "reward_form", "encoder", "seed", "steps",
+    "linear_error_m", "angle_error_rad", "success_20mm", "grasp_success",
+    "blind_linear_error_m", "blind_angle_error_rad", "do_nothing_linear_error_m", "oracle_linear_error_m",
+    "shuffled_images_linear_error_m", "shuffled_images_angle_error_rad", "best_validation_linear_error_m",
+    "final_validation_linear_error_m", "wall_time_s",
+)
+
+
+def run_table_row(run_dir: Path) -> dict:
+    """One row of a results table from a run folder (``metrics/`` and ``params.yaml`` of a real run)."""
+    run_dir = Path(run_dir)
+    metrics = read_evaluation(run_dir / "metrics")
+    raw = yaml.safe_load((run_dir / "params.yaml").read_text()) if (run_dir / "params.yaml").exists() else {}
+    if not raw:
+        raise AssetError(f"{run_dir}/params.yaml not found: copy the run's params.yaml beside its metrics/")
+    mean = lambda section, key: section["reach"][key]["mean"]  # noqa: E731
+    summaries = [read_json(run_dir / "metrics" / stage / "summary.json", stage) for stage in ("pretrain", "finetune")]
+    validation = read_validation(run_dir / "metrics", "pretrain")
+    baselines, ablation = metrics.get("baselines", {}), metrics.get("ablation", {})
+    shuffled = ablation.get("shuffled_images")
+    return {
+        "run": run_dir.name, "reward": raw["reward"], "reward_form": raw.get("reward_form", "eq9"),
+        "encoder": raw["sac"].get("encoder", "critic"), "seed": raw["seed"],
+        "steps": sum(int(s["steps"]) for s in summaries),
+        "linear_error_m": mean(metrics, "linear_error_m"), "angle_error_rad": mean(metrics, "angle_error_rad"),
+        "success_20mm": metrics["reach"]["success_20mm"], "grasp_success": metrics["grasp"]["success_rate"],
+        "blind_linear_error_m": mean(baselines["blind"], "linear_error_m") if "blind" in baselines else "",
+        "blind_angle_error_rad": mean(baselines["blind"], "angle_error_rad") if "blind" in baselines else "",
+        "do_nothing_linear_error_m": mean(baselines["do_nothing"], "linear_error_m") if "do_nothing" in baselines else "",
+        "oracle_linear_error_m": mean(metrics["oracle"], "linear_error_m"),
+        "shuffled_images_linear_error_m": mean(shuffled, "linear_error_m") if shuffled else "",
+        "shuffled_images_angle_error_rad": mean(shuffled, "angle_error_rad") if shuffled else "",
+        "best_validation_linear_error_m": float(np.min(validation["linear_error_m"])),
+        "final_validation_linear_error_m": float(validation["linear_error_m"][-1]),
+        "wall_time_s": round(sum(float(s.get("wall_seconds_this_session", 0.0)) for s in summaries), 1),
+    }
+
+
+def write_run_table(run_dirs: Sequence[Path], out_csv: Path) -> list[dict]:
+    """``table.csv``: one row per run folder, in the order given (columns: :data:`RUN_TABLE_COLUMNS`)."""
+    from dqpipe.io import write_text_atomic
+
+    rows = [run_table_row(d) for d in run_dirs]
+    if not rows:
+        raise DqpipeError("no runs: pass --runs DIR... (each with metrics/ and params.yaml)")
+    lines = [",".join(RUN_TABLE_COLUMNS)]
+    for row in rows:
+        lines.append(",".join(f"{row[c]:.4f}" if isinstance(row[c], float) else str(row[c]) for c in RUN_TABLE_COLUMNS))
+    out_csv.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out_csv, "\n".join(lines) + "\n")
+    return rows
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m dqpipe.report aggregate --runs DIR... [--experiments exp.json] --out DIR``."""
+    """``python -m dqpipe.report aggregate --runs DIR... [--experiments exp.json] --out DIR``, or
+    ``python -m dqpipe.report table --runs DIR... --out table.csv``."""
     parser = argparse.ArgumentParser(prog="python -m dqpipe.report", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     agg = sub.add_parser("aggregate", help="Fig. 3 and Table III over several runs (seeds) per reward")
@@ -745,7 +800,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     agg.add_argument("--out", type=Path, default=Path("reports/aggregate"))
     agg.add_argument("--window", type=int, default=20, help="episodes in the rolling mean of Fig. 3")
     agg.add_argument("--band", choices=("minmax", "std"), default="minmax", help="band over seeds in Fig. 3")
+    tab = sub.add_parser("table", help="one row per run: errors beside blind, shuffled images and validation")
+    tab.add_argument("--runs", nargs="+", type=Path, required=True, help="run folders, each holding metrics/ and params.yaml")
+    tab.add_argument("--out", type=Path, required=True, help="the CSV to write")
     args = parser.parse_args(argv)
+
+    if args.command == "table":
+        def table() -> None:
+            rows = write_run_table(args.runs, args.out)
+            print(f"report: {len(rows)} runs -> {args.out}")
+
+        return exit_status(table)
 
     def aggregate() -> None:
         runs = [load_run(d) for d in args.runs]

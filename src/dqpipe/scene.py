@@ -52,6 +52,7 @@ def fk_errors(env: ReachEnv, rng: np.random.Generator, samples: int) -> tuple[fl
 def rest_check(env: ReachEnv, object_id: str, seconds: float) -> dict:
     """Place ``object_id`` at the spawn centre, simulate ``seconds``, and measure how it moved."""
     env.reset(options={"episode": EpisodeSpec(object_id, tuple(env.scene.spawn_center_xy_m), 0.0)})
+    env.release_object()  # with its real mass: a static object would always "rest"
     start, _ = env.object_pose()
     env.world.step(int(round(seconds / env.world.time_step_s)))
     end, quat = env.object_pose()

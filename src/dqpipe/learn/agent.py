@@ -74,7 +74,7 @@ from dqpipe.learn.encoder import DEFAULT_KERNEL_SIZES, DEFAULT_STRIDES, ImageEnc
 IMAGES_KEY = "images"
 PRIVILEGED_KEYS = ("target",)
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SB3's SAC bounds
-AUX_POSITION_SCALE = 10.0  # the aux head predicts the target position in decimetres: spreads ~ the rotation columns'
+ERROR_POSITION_SCALE = 10.0  # target-minus-TCP position in decimetres: it then spreads like the rotation columns' differences
 WARMUPS = ("random", "oracle", "policy")
 
 
@@ -168,10 +168,12 @@ class SharedEncoderSACPolicy(BasePolicy):
     :param channels_last: NHWC activations in the encoder.
     :param target_encoder: ``"online"`` (no_grad online encoder for next-state features) or ``"polyak"``
         (a Polyak-averaged encoder copy, ``encoder_tau``).
-    :param actor_sees_target: the actor also reads the privileged ``"target"`` (the state-based check).
+    :param actor_sees_target: the actor also reads the privileged target, relative to the TCP (the
+        state-based check).
     :param aux_target: an auxiliary linear head on the image features that regresses the privileged
-        ``"target"`` pose; its loss trains the encoder beside the critic's, so the features must
-        locate the object (Pinto et al. 2017's state-predicting bottleneck).
+        target relative to the TCP (``target_error``); its loss trains the encoder beside the critic's, so the features must
+        locate the object (Pinto et al. 2017's state-predicting bottleneck), and the actor reads its
+        estimate. Only the loss reads the true target: at test time the estimate comes from the images.
     """
 
     def __init__(
@@ -224,9 +226,12 @@ class SharedEncoderSACPolicy(BasePolicy):
         privileged = [k for k in vector_keys if k in PRIVILEGED_KEYS]
         if (actor_sees_target or aux_target) and not privileged:
             raise ValueError("actor_sees_target and aux_target need the privileged 'target' key in the observation")
+        if privileged and observation_space.spaces.get("tcp", None) is not None:
+            if observation_space.spaces["tcp"].shape != observation_space.spaces["target"].shape:
+                raise ValueError("the 'tcp' and 'target' keys must have the same shape (the policy uses their difference)")
         self.actor_sees_target, self.aux_target = actor_sees_target, aux_target
-        self.actor_keys = [k for k in vector_keys if k not in PRIVILEGED_KEYS] + (privileged if actor_sees_target else [])
-        self.critic_keys = list(dict.fromkeys(self.actor_keys + (privileged if asymmetric else [])))
+        self.actor_keys = [k for k in vector_keys if k not in PRIVILEGED_KEYS]
+        self.critic_keys = self.actor_keys + (privileged if asymmetric else [])
 
         def width(keys: list[str]) -> int:
             return features_dim + sum(int(np.prod(observation_space.spaces[k].shape)) for k in keys)
@@ -240,9 +245,15 @@ class SharedEncoderSACPolicy(BasePolicy):
             channels_last=channels_last,
             kernel_sizes=self.encoder_kernel_sizes,
         )
-        self.actor = SquashedGaussianActor(width(self.actor_keys), action_dim, self.net_arch)
-        self.critic = TwinQ(width(self.critic_keys), action_dim, self.net_arch, n_critics)
-        self.critic_target = TwinQ(width(self.critic_keys), action_dim, self.net_arch, n_critics)
+        # The target relative to the TCP (target_error): what a reach acts on. An MLP given both absolute poses
+        # must learn their difference at centimetre scale itself, and learns the reach far more slowly.
+        error_dim = int(np.prod(observation_space.spaces["target"].shape)) if privileged else 0
+        self.error_dim = error_dim
+        actor_extra = error_dim if (actor_sees_target or aux_target) else 0
+        critic_extra = error_dim if (asymmetric and privileged) else 0
+        self.actor = SquashedGaussianActor(width(self.actor_keys) + actor_extra, action_dim, self.net_arch)
+        self.critic = TwinQ(width(self.critic_keys) + critic_extra, action_dim, self.net_arch, n_critics)
+        self.critic_target = TwinQ(width(self.critic_keys) + critic_extra, action_dim, self.net_arch, n_critics)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
         self.encoder_target: ImageEncoder | None = None
@@ -256,7 +267,7 @@ class SharedEncoderSACPolicy(BasePolicy):
 
         self.aux_head: nn.Linear | None = None
         if aux_target:
-            self.aux_head = nn.Linear(features_dim, int(np.prod(observation_space.spaces["target"].shape)))
+            self.aux_head = nn.Linear(features_dim, error_dim)
 
         lr = lr_schedule(1)
         self.actor.optimizer = self.optimizer_class(self.actor.parameters(), lr=lr, **self.optimizer_kwargs)
@@ -298,19 +309,29 @@ class SharedEncoderSACPolicy(BasePolicy):
         encoder = self.encoder_target if (target and self.encoder_target is not None) else self.encoder
         return encoder(images, bf16=self.bf16 and bf16_supported(images.device.type))
 
+    @staticmethod
+    def target_error(obs: dict[str, th.Tensor]) -> th.Tensor:
+        """``target − tcp`` feature-wise, the position part in decimetres (ERROR_POSITION_SCALE)."""
+        error = obs["target"].float().flatten(1) - obs["tcp"].float().flatten(1)
+        return th.cat([error[:, :3] * ERROR_POSITION_SCALE, error[:, 3:]], dim=1)
+
     def actor_input(self, features: th.Tensor, obs: dict[str, th.Tensor]) -> th.Tensor:
-        return th.cat([features, *(obs[k].float().flatten(1) for k in self.actor_keys)], dim=1)
+        inputs = [features, *(obs[k].float().flatten(1) for k in self.actor_keys)]
+        if self.actor_sees_target:
+            inputs.append(self.target_error(obs))
+        elif self.aux_head is not None:
+            inputs.append(self.aux_head(features).detach())  # its estimate, from the images alone
+        return th.cat(inputs, dim=1)
 
     def critic_input(self, features: th.Tensor, obs: dict[str, th.Tensor]) -> th.Tensor:
-        return th.cat([features, *(obs[k].float().flatten(1) for k in self.critic_keys)], dim=1)
+        inputs = [features, *(obs[k].float().flatten(1) for k in self.critic_keys)]
+        if "target" in self.critic_keys:
+            inputs.append(self.target_error(obs))
+        return th.cat(inputs, dim=1)
 
     def aux_loss(self, features: th.Tensor, obs: dict[str, th.Tensor]) -> th.Tensor:
-        """MSE of the aux head's target-pose estimate, position in decimetres (AUX_POSITION_SCALE) so that
-        it weighs like the unit rotation columns."""
-        target = obs["target"].float().flatten(1)
-        scale = th.ones_like(target[:1])
-        scale[:, :3] = AUX_POSITION_SCALE
-        return F.mse_loss(self.aux_head(features), target * scale)
+        """MSE of the aux head's estimate of :meth:`target_error` from the image features."""
+        return F.mse_loss(self.aux_head(features), self.target_error(obs))
 
     def forward(self, obs: dict[str, th.Tensor], deterministic: bool = False) -> th.Tensor:
         return self._predict(obs, deterministic=deterministic)
@@ -550,6 +571,7 @@ def make_agent(
     aux_weight: float = 1.0,
     warmup: str = "random",
     warmup_noise: float = 0.3,
+    initial_ent_coef: float = 1.0,
 ) -> ImageSAC:
     """An ``ImageSAC`` for a dqpipe env (one env; see the module docstring for the observation contract).
 
@@ -569,6 +591,7 @@ def make_agent(
     :param encoder_signal: ``"critic"`` (the encoder learns from the critic loss only), ``"aux"`` (and from
         an aux head regressing the privileged target pose) or ``"state"`` (the actor also reads the target).
     :param aux_weight, warmup, warmup_noise: see ``ImageSAC``.
+    :param initial_ent_coef: α at the start; SAC then tunes it to the target entropy.
     """
     n_envs = env.num_envs if isinstance(env, VecEnv) else 1
     if n_envs != 1:
@@ -602,6 +625,7 @@ def make_agent(
             "aux_target": encoder_signal == "aux",
         },
         augment_pad=augment_pad if augment else 0,
+        ent_coef=f"auto_{initial_ent_coef}",
         aux_weight=aux_weight,
         warmup=warmup,
         warmup_noise=warmup_noise,

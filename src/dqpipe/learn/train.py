@@ -215,6 +215,7 @@ class TrainingRun:
             gamma=sac.gamma, tau=sac.tau, device=sac.device, seed=self.params.seed, features_dim=sac.features_dim,
             augment=sac.augment, bf16={"auto": "auto", "bf16": True, "fp32": False}[sac.precision],
             asymmetric=sac.asymmetric, encoder_signal=sac.encoder, aux_weight=sac.aux_weight,
+            initial_ent_coef=sac.initial_ent_coef,
             tensorboard_log=str(self.paths.run_dir / "tb"),
         )
         if state is None:

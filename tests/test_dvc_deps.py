@@ -1,0 +1,91 @@
+"""DVC re-runs a stage only when its inputs change: every stage depends on all the package code it can run,
+and byte-compiled files are not inputs."""
+
+import ast
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE = ROOT / "src" / "dqpipe"
+
+
+def module_path(name: str) -> Path | None:
+    """The source file of a ``dqpipe`` module (a package's ``__init__.py``), or None if it is not ours."""
+    if name != "dqpipe" and not name.startswith("dqpipe."):
+        return None
+    parts = name.split(".")[1:]
+    if not parts:
+        return PACKAGE / "__init__.py"
+    relative = Path(*parts)
+    for candidate in (PACKAGE / relative.with_suffix(".py"), PACKAGE / relative / "__init__.py"):
+        if candidate.exists():
+            return candidate
+    return None
+
+
+def imported_modules(path: Path) -> set[str]:
+    """Every module an ``import`` or ``from ... import`` anywhere in the file names (function-local ones
+    included), with ``from package import module`` resolved to the module where it is one."""
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.add(node.module)
+            names.update(f"{node.module}.{alias.name}" for alias in node.names)
+    return names
+
+
+def import_closure(script: Path) -> set[Path]:
+    """The dqpipe source files a stage script can run: its imports, theirs, and every parent package."""
+    seen: set[Path] = set()
+    queue = [script]
+    while queue:
+        for name in imported_modules(queue.pop()):
+            parts = name.split(".")
+            for depth in range(1, len(parts) + 1):
+                path = module_path(".".join(parts[:depth]))
+                if path is not None and path not in seen:
+                    seen.add(path)
+                    queue.append(path)
+    return seen
+
+
+def covered(path: Path, deps: list[str]) -> bool:
+    relative = path.relative_to(ROOT).as_posix()
+    return any(relative == dep or relative.startswith(dep.rstrip("/") + "/") for dep in deps)
+
+
+def test_every_stage_depends_on_all_the_code_it_can_run():
+    stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
+    missing = []
+    for name, stage in stages.items():
+        deps = [d if isinstance(d, str) else next(iter(d)) for d in stage.get("deps", [])]
+        script = ROOT / "stages" / f"{name}.py"
+        assert f"stages/{name}.py" in deps, f"{name}: its script is not a dep"
+        for path in sorted(import_closure(script)):
+            if path.name == "__init__.py" and not path.read_text().strip():
+                continue  # an empty package marker runs nothing
+            if not covered(path, deps):
+                missing.append(f"{name}: {path.relative_to(ROOT)}")
+    assert not missing, "stages missing deps on code they run:\n" + "\n".join(missing)
+
+
+def test_editing_the_report_retrains_nothing():
+    stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
+    for name in ("pretrain", "finetune", "evaluate"):
+        deps = [d if isinstance(d, str) else next(iter(d)) for d in stages[name]["deps"]]
+        assert not covered(PACKAGE / "report.py", deps), name
+
+
+def test_bytecode_is_not_an_input():
+    patterns = (ROOT / ".dvcignore").read_text().split()
+    assert "__pycache__/" in patterns and "*.pyc" in patterns
+
+
+def test_the_closure_sees_function_local_imports(tmp_path):
+    script = tmp_path / "stage.py"
+    script.write_text("def main():\n    from dqpipe.evaluate import evaluate_agent\n")
+    closure = {p.relative_to(PACKAGE).as_posix() for p in import_closure(script)}
+    assert {"evaluate.py", "stats.py", "manipulation.py", "env.py", "learn/agent.py"} <= closure
