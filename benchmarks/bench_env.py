@@ -39,7 +39,7 @@ def main() -> None:
     env = ReachEnv(camera_resolution=args.resolution)
     physics = env.world.step = Timed(env.world.step)
     ik = env.arm.inverse = Timed(env.arm.inverse)
-    render = env.cameras.render_all = Timed(env.cameras.render_all)
+    render = env.robot.cameras.render_all = Timed(env.robot.cameras.render_all)
     rng = np.random.default_rng(0)
     env.reset(seed=0)
     for timer in (physics, ik, render):

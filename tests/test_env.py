@@ -159,7 +159,7 @@ def test_released_object_falls_with_its_real_mass(make_env):
     unwrapped.world.step(24)
     held, _ = unwrapped.object_pose()
     assert held[2] == pytest.approx(position[2] + 0.05, abs=1e-6)
-    unwrapped.release_object()
+    unwrapped.task.release_object()
     unwrapped.world.step(240)
     fallen, _ = unwrapped.object_pose()
     assert fallen[2] == pytest.approx(position[2], abs=0.005)
@@ -182,7 +182,7 @@ def test_random_cartesian_steps_are_small_joint_motions(make_env):
             goal = start if info["ik_failed"] else info["goal_position"]
             errors.append(np.linalg.norm(info["tcp_position"] - goal))
             if not info["ik_failed"]:
-                commanded.append(np.max(np.abs(unwrapped.last_joint_command - q_before)))
+                commanded.append(np.max(np.abs(unwrapped.robot.last_joint_command - q_before)))
     errors = np.asarray(errors)
     assert np.mean(errors < 0.005) >= 0.99
     assert errors.max() < 0.05

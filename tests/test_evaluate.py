@@ -89,7 +89,7 @@ def test_blind_and_do_nothing_baselines_read_no_target(env):
     """Blind steers to one fixed pose whatever the episode; do-nothing stays home."""
     from dqpipe.evaluate import do_nothing_policy, fixed_pose_policy
 
-    fixed = (np.array([0.0, -0.5, 0.15]), env.home_quat_xyzw)
+    fixed = (np.array([0.0, -0.5, 0.15]), env.robot.home_quat_xyzw)
     ends = []
     for spec in (EpisodeSpec("005_tomato_soup_can", (0.1, -0.6), 0.0), EpisodeSpec("061_foam_brick", (-0.1, -0.4), 1.0)):
         row = run_episode(env, fixed_pose_policy(*fixed), spec)
@@ -134,7 +134,7 @@ def test_grasp_after_a_scripted_reach_succeeds(env):
 
 def test_grasp_of_an_untouched_object_fails(env):
     env.reset(seed=0, options={"episode": EpisodeSpec("005_tomato_soup_can", (0.1, -0.6), 0.0)})
-    outcome = grasp_and_carry_home(env)  # the TCP is still at home, far above the can
+    outcome = grasp_and_carry_home(env.robot, env.world, env.object_body)  # the TCP is still at home, far above the can
     assert not outcome["success"] and outcome["fingers_in_contact"] == 0 and abs(outcome["lift_m"]) < 0.01
 
 

@@ -13,6 +13,7 @@ import trimesh
 
 from dqpipe.assets.catalogue import ycb_objects
 from dqpipe.assets.robot import build_robot_urdf
+from dqpipe.sim.world import World
 from dqpipe.sim.gripper import Gripper
 
 OBJECT_ID = "005_tomato_soup_can"
@@ -60,8 +61,10 @@ class _Scene:
     """Plane, robot (base at the world origin) and its gripper in one DIRECT client."""
 
     def __init__(self, robot_dir: Path):
-        self.client = p.connect(p.DIRECT)
-        p.setGravity(0, 0, -9.81, physicsClientId=self.client)
+        # A World for its client (gravity, 240 Hz); the test lays its own plane instead of the table.
+        self.world = World(table_size_m=(1.0, 1.0, 0.05), table_top_z_m=0.0, robot_base_xyz_m=(0.0, 0.0, 0.0),
+                           spawn_center_xy_m=(0.0, 0.0), spawn_half_extent_m=(0.1, 0.1))
+        self.client = self.world.client_id
         plane_shape = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=self.client)
         self.plane = p.createMultiBody(0, plane_shape, physicsClientId=self.client)
         self.robot = p.loadURDF(str(robot_dir / "robot.urdf"), useFixedBase=True, physicsClientId=self.client)
@@ -76,7 +79,7 @@ class _Scene:
         self.arm = [names[n] for n in layout["arm_joints"]]
         self.movable = names["movable"]
         self.tcp = names["link:" + layout["tcp_link"]]
-        self.gripper = Gripper.from_robot_json(self.client, self.robot, layout)
+        self.gripper = Gripper.from_robot_json(self.world, self.robot, layout)
         self.gripper.reset_open()
         for j, q in zip(self.arm, HOME_RAD):
             p.resetJointState(self.robot, j, q, physicsClientId=self.client)

@@ -126,7 +126,8 @@ def run_episode(env, policy: Policy, spec: EpisodeSpec, *, grasp: bool = False,
         row[success_key(threshold)] = bool(info["linear_error_m"] < threshold)
     row["success_pose"] = bool(info["linear_error_m"] < 0.02 and info["angle_error_rad"] < success_threshold_rad)
     if grasp:
-        outcome = grasp_and_carry_home(env.unwrapped)
+        unwrapped = env.unwrapped
+        outcome = grasp_and_carry_home(unwrapped.robot, unwrapped.world, unwrapped.task.object_body)
         row.update({f"grasp_{key}": value for key, value in outcome.items()})
     return row
 

@@ -28,14 +28,14 @@ class GraspSettings:
     min_lift_m: float = 0.05
 
 
-def _track(env, position, quat_xyzw, physics_steps: int) -> None:
+def _track(robot, world, position, quat_xyzw, physics_steps: int) -> None:
     """Command the TCP pose by IK and step physics, updating the gripper every physics step."""
-    q = env.arm.inverse(position, quat_xyzw, env.arm.joint_positions())
+    q = robot.arm.inverse(position, quat_xyzw, robot.arm.joint_positions())
     if q is not None:
-        env.arm.command_joints(q)
+        robot.arm.command_joints(q)
     for _ in range(physics_steps):
-        env.world.step(1)
-        env.gripper.update()
+        world.step(1)
+        robot.gripper.update()
 
 
 def _line(start_position, start_quat, end_position, end_quat, waypoint_m: float):
@@ -48,30 +48,31 @@ def _line(start_position, start_quat, end_position, end_quat, waypoint_m: float)
         yield (1 - fraction) * np.asarray(start_position) + fraction * np.asarray(end_position), slerp(fraction).as_quat()
 
 
-def grasp_and_carry_home(env, settings: GraspSettings = GraspSettings()) -> dict:
-    """Run the manipulation task on the env's current state (the end of a reach episode).
+def grasp_and_carry_home(robot, world, object_body: int, settings: GraspSettings = GraspSettings()) -> dict:
+    """Run the manipulation task from the current state (the end of a reach episode).
 
-    ``env`` is a :class:`dqpipe.env.ReachEnv` (unwrapped). Returns the outcome: ``success``,
+    ``robot`` is a :class:`dqpipe.sim.robot.Robot` in ``world``; ``object_body`` the object to grasp (held
+    static while reaching, it gets its real mass back first). Returns the outcome: ``success``,
     ``fingers_in_contact`` (after closing and after the hold), ``lift_m`` (object height gain).
     """
-    dt = env.world.time_step_s
-    env.release_object()  # held static while reaching: the grasp lifts its real mass
-    object_start, _ = env.object_pose()
-    env.gripper.close_until_contact(lambda: env.world.step(1), max_steps=int(settings.close_seconds / dt))
-    contacts_after_close = sum(env.gripper.finger_contacts(env.object_body).values())
+    dt = world.time_step_s
+    world.set_static(object_body, False)
+    object_start, _ = world.body_pose(object_body)
+    robot.gripper.close_until_contact(lambda: world.step(1), max_steps=int(settings.close_seconds / dt))
+    contacts_after_close = sum(robot.gripper.finger_contacts(object_body).values())
 
     steps_per_waypoint = max(1, int(round(settings.waypoint_m / settings.carry_speed_m_s / dt)))
-    position, quat = env.arm.tcp_pose()
+    position, quat = robot.tcp_pose()
     lifted = position + np.array([0.0, 0.0, settings.lift_m])
     for waypoint in _line(position, quat, lifted, quat, settings.waypoint_m):
-        _track(env, *waypoint, steps_per_waypoint)
-    for waypoint in _line(lifted, quat, env.cfg.home_tcp_xyz_m, env.home_quat_xyzw, settings.waypoint_m):
-        _track(env, *waypoint, steps_per_waypoint)
-    _track(env, env.cfg.home_tcp_xyz_m, env.home_quat_xyzw, int(settings.hold_seconds / dt))
+        _track(robot, world, *waypoint, steps_per_waypoint)
+    for waypoint in _line(lifted, quat, robot.cfg.home_tcp_xyz_m, robot.home_quat_xyzw, settings.waypoint_m):
+        _track(robot, world, *waypoint, steps_per_waypoint)
+    _track(robot, world, robot.cfg.home_tcp_xyz_m, robot.home_quat_xyzw, int(settings.hold_seconds / dt))
 
-    object_end, _ = env.object_pose()
-    fingers = sum(env.gripper.finger_contacts(env.object_body).values())
-    touches_other = any(c.body_b != env.robot_id for c in env.world.contacts(env.object_body))
+    object_end, _ = world.body_pose(object_body)
+    fingers = sum(robot.gripper.finger_contacts(object_body).values())
+    touches_other = any(c.body_b != robot.body for c in world.contacts(object_body))
     lift = float(object_end[2] - object_start[2])
     success = fingers >= settings.min_fingers and not touches_other and lift >= settings.min_lift_m
     return {

@@ -36,13 +36,13 @@ CAMERAS = ("wrist", "front", "side")
 def fk_errors(env: ReachEnv, rng: np.random.Generator, samples: int) -> tuple[float, float]:
     """Largest (position m, orientation rad) gap between the simulated flange and the DH model's,
     over random joint angles."""
-    flange = env.world.link_index(env.robot_id, "tool0")
+    flange = env.world.link_index(env.robot.body, "tool0")
     world_from_base = pose_matrix(*env.world.pose_base_to_world(np.zeros(3), [0, 0, 0, 1]))
     worst_m, worst_rad = 0.0, 0.0
     for _ in range(samples):
         q = rng.uniform(-math.pi, math.pi, 6)
         env.arm.reset_joints(q)
-        simulated = pose_matrix(*env.world.link_pose(env.robot_id, flange))
+        simulated = pose_matrix(*env.world.link_pose(env.robot.body, flange))
         model = world_from_base @ kinematics.URDF_BASE_LINK_FROM_DH_BASE @ kinematics.forward(q)
         position, angle = kinematics.pose_error(simulated, model)
         worst_m, worst_rad = max(worst_m, float(position)), max(worst_rad, float(angle))
@@ -52,14 +52,14 @@ def fk_errors(env: ReachEnv, rng: np.random.Generator, samples: int) -> tuple[fl
 def rest_check(env: ReachEnv, object_id: str, seconds: float) -> dict:
     """Place ``object_id`` at the spawn centre, simulate ``seconds``, and measure how it moved."""
     env.reset(options={"episode": EpisodeSpec(object_id, tuple(env.scene.spawn_center_xy_m), 0.0)})
-    env.release_object()  # with its real mass: a static object would always "rest"
+    env.task.release_object()  # with its real mass: a static object would always "rest"
     start, _ = env.object_pose()
     env.world.step(int(round(seconds / env.world.time_step_s)))
     end, quat = env.object_pose()
     return {
         "moved_m": float(np.linalg.norm(end - start)),
         "tilt_rad": tilt_rad(env.catalogue[object_id], quat),
-        "height_above_table_m": float(end[2] - env.table_top_base_z_m),
+        "height_above_table_m": float(end[2] - env.robot.table_top_base_z_m),
     }
 
 
@@ -87,7 +87,7 @@ def write_previews(env: ReachEnv, previews_dir: Path, scale: int = 4) -> list[st
     names = []
     write_bytes_atomic(previews_dir / "scene.png", _to_png(overview_image(env)))
     names.append("scene.png")
-    images = env.cameras.render_all()
+    images = env.robot.images()
     for index, camera in enumerate(CAMERAS):
         for channel, kind in enumerate(("grey", "depth")):
             image = images[2 * index + channel]
@@ -155,7 +155,7 @@ def build_scene(
             "camera_resolution": resolution,
             "camera_channel_ranges": channel_ranges,
             "previews": preview_names,
-            "home_q_rad": [float(a) for a in env.home_q],
+            "home_q_rad": [float(a) for a in env.robot.home_q],
         }
         write_json_atomic(staging / "scene.json", manifest)
     return manifest

@@ -183,3 +183,80 @@ def tcp_yaw(tcp_quat_xyzw) -> float:
     """Yaw about the table normal of the TCP's +x axis, radians."""
     x_axis = Rotation.from_quat(tcp_quat_xyzw).apply([1.0, 0.0, 0.0])
     return float(np.arctan2(x_axis[1], x_axis[0]))
+
+
+class ReachTask:
+    """One reach episode at a time: the object, its grasp target, the reward, the step count and the events.
+
+    It places the episode's object in the :class:`~dqpipe.sim.world.World` (held static while reaching
+    with ``reach_object: static``), computes the grasp target, and from the TCP pose after each step the
+    error, the reward (``measure`` × ``reward_fn``, see :mod:`dqpipe.rewards`) and the events counted
+    instead of ending the episode (table contacts, knock-overs, IK refusals). Poses in the robot base
+    frame: positions in metres, quaternions (x, y, z, w).
+    """
+
+    def __init__(self, world, catalogue: dict[str, ObjectInfo], cfg, reward_params, *, measure, reward_fn,
+                 table_top_base_z_m: float, reference_yaw_rad: float, closing_yaw_offset_rad: float):
+        self.world, self.catalogue, self.cfg, self.reward_params = world, catalogue, cfg, reward_params
+        self.measure, self.reward_fn = measure, reward_fn
+        self.table_top_base_z_m = table_top_base_z_m
+        self.reference_yaw_rad, self.closing_yaw_offset_rad = reference_yaw_rad, closing_yaw_offset_rad
+        self.object_body: int | None = None
+        self.episode: EpisodeSpec | None = None
+        self.target_position = np.zeros(3)
+        self.target_quat_xyzw = np.array([0.0, 0.0, 0.0, 1.0])
+        self.previous_error = None
+        self.steps = 0
+        self.events = {"table_contacts": 0, "knock_overs": 0, "ik_failures": 0}
+
+    def reset(self, spec: EpisodeSpec, tcp_position, tcp_quat_xyzw):
+        """Place ``spec``'s object, compute its grasp target and the starting error; returns the error."""
+        self.episode = spec
+        self._place_object(spec)
+        object_position, object_quat = self.object_pose()
+        self.target_position, self.target_quat_xyzw = grasp_target(
+            self.catalogue[spec.object_id], object_position, object_quat, self.table_top_base_z_m,
+            reference_yaw_rad=self.reference_yaw_rad, grasp_depth_m=self.cfg.grasp_depth_m,
+            closing_yaw_offset_rad=self.closing_yaw_offset_rad, min_height_m=self.cfg.min_tcp_height_m,
+        )
+        self.previous_error = self.measure(tcp_position, tcp_quat_xyzw, self.target_position, self.target_quat_xyzw)
+        self.steps = 0
+        self.events = {"table_contacts": 0, "knock_overs": 0, "ik_failures": 0}
+        return self.previous_error
+
+    def step(self, tcp_position, tcp_quat_xyzw, *, table_contact: bool, ik_failed: bool):
+        """Score a finished step from the TCP pose after it: (reward, error, knocked_over, truncated)."""
+        self.steps += 1
+        error = self.measure(tcp_position, tcp_quat_xyzw, self.target_position, self.target_quat_xyzw)
+        reward = self.reward_fn(error, self.previous_error, self.reward_params,
+                                rotation_controlled=self.cfg.action_space == "pose")
+        self.previous_error = error
+        knocked_over = self.knocked_over()
+        self.events["table_contacts"] += table_contact
+        self.events["knock_overs"] += knocked_over
+        self.events["ik_failures"] += ik_failed
+        return float(reward), error, knocked_over, self.steps >= self.cfg.max_steps
+
+    def object_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """The object's pose in the robot base frame (position m, quat_xyzw)."""
+        return self.world.pose_world_to_base(*self.world.body_pose(self.object_body))
+
+    def knocked_over(self) -> bool:
+        """The object is tilted past ``max_object_tilt_rad`` from rest, or fallen below the table top."""
+        position, quat = self.object_pose()
+        info = self.catalogue[self.episode.object_id]
+        return bool(tilt_rad(info, quat) > self.cfg.max_object_tilt_rad or position[2] < self.table_top_base_z_m)
+
+    def release_object(self) -> None:
+        """Give a held (``reach_object: static``) object back its real mass, for the grasp."""
+        self.world.set_static(self.object_body, False)
+
+    def _place_object(self, spec: EpisodeSpec) -> None:
+        if self.object_body is not None:
+            self.world.remove_body(self.object_body)
+        info = self.catalogue[spec.object_id]
+        position_base = np.array([*spec.position_xy_m, self.table_top_base_z_m + info.com_height_m])
+        position_world, quat_world = self.world.pose_base_to_world(position_base, spawn_quat_xyzw(info, spec.yaw_rad))
+        self.object_body = self.world.load_object(info.urdf, position_world, quat_world)
+        if self.cfg.reach_object == "static":
+            self.world.set_static(self.object_body, True)

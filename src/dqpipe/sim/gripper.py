@@ -31,6 +31,7 @@ from typing import Callable, Mapping, Sequence
 import pybullet as p
 
 from dqpipe.errors import AssetError
+from dqpipe.sim.world import World
 
 # Closing phases = index of the joint being driven (joint_1, joint_2, joint_3); 3: finished.
 _PROXIMAL, _MIDDLE, _DISTAL, _DONE = 0, 1, 2, 3
@@ -62,7 +63,7 @@ class Gripper:
 
     def __init__(
         self,
-        client_id: int,
+        world: World,
         robot_id: int,
         fingers: Mapping[str, Mapping[str, Sequence[str]]],
         scissor_joints: Sequence[str] = (),
@@ -77,9 +78,9 @@ class Gripper:
         friction_anchor: bool = True,
         scissor_rad: float = 0.0,
         scissor_torque_nm: float = 20.0,
-        time_step_s: float = 1.0 / 240.0,
     ):
-        self.client_id = client_id
+        self.world = world
+        self.client_id = client_id = world.client_id
         self.robot_id = robot_id
         self.max_torque_nm = max_torque_nm
         self.close_speed_rad_s = close_speed_rad_s
@@ -89,7 +90,7 @@ class Gripper:
         self.contact_distance_m = contact_distance_m
         self.scissor_rad = scissor_rad
         self.scissor_torque_nm = scissor_torque_nm
-        self.time_step_s = time_step_s
+        self.time_step_s = world.time_step_s
 
         joint_index, link_index, limits = {}, {}, {}
         for j in range(p.getNumJoints(robot_id, physicsClientId=client_id)):
@@ -119,11 +120,11 @@ class Gripper:
         self._apply()
 
     @classmethod
-    def from_robot_json(cls, client_id: int, robot_id: int, robot_json: str | Path | Mapping, **kwargs) -> "Gripper":
+    def from_robot_json(cls, world: World, robot_id: int, robot_json: str | Path | Mapping, **kwargs) -> "Gripper":
         """Build from ``robot.json`` (a path or its parsed dict) written by ``build_robot_urdf``."""
         layout = robot_json if isinstance(robot_json, Mapping) else json.loads(Path(robot_json).read_text())
         gripper = layout["gripper"]
-        return cls(client_id, robot_id, gripper["fingers"], gripper.get("scissor_joints", ()), **kwargs)
+        return cls(world, robot_id, gripper["fingers"], gripper.get("scissor_joints", ()), **kwargs)
 
     # ---- commands -----------------------------------------------------------------------------
 
