@@ -31,6 +31,7 @@ stages:
       - src/dqpipe/config.py
       - src/dqpipe/errors.py
       - src/dqpipe/io.py
+      - src/dqpipe/physics.py
       - data/ycb/raw
     params:
       - objects
@@ -55,6 +56,7 @@ stages:
       - src/dqpipe/io.py
       - src/dqpipe/kinematics.py
       - src/dqpipe/oracle.py
+      - src/dqpipe/physics.py
       - src/dqpipe/rewards.py
       - src/dqpipe/scene.py
       - src/dqpipe/sim
@@ -89,6 +91,7 @@ stages:
       - src/dqpipe/learn
       - src/dqpipe/manipulation.py
       - src/dqpipe/oracle.py
+      - src/dqpipe/physics.py
       - src/dqpipe/rewards.py
       - src/dqpipe/sim
       - src/dqpipe/stats.py
@@ -145,6 +148,7 @@ stages:
       - src/dqpipe/learn
       - src/dqpipe/manipulation.py
       - src/dqpipe/oracle.py
+      - src/dqpipe/physics.py
       - src/dqpipe/rewards.py
       - src/dqpipe/sim
       - src/dqpipe/stats.py
@@ -204,6 +208,7 @@ stages:
       - src/dqpipe/learn/encoder.py
       - src/dqpipe/manipulation.py
       - src/dqpipe/oracle.py
+      - src/dqpipe/physics.py
       - src/dqpipe/rewards.py
       - src/dqpipe/sim
       - src/dqpipe/stats.py

@@ -68,3 +68,15 @@ def test_unreadable_params_file(tmp_path):
     (tmp_path / "params.yaml").write_text("seed: [1\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load_params(tmp_path / "params.yaml")
+
+
+def test_success_thresholds_must_include_the_success_radius():
+    """Regression: -S evaluate.success_thresholds_m=[0.01,0.05] ran the whole evaluation, then a KeyError."""
+    import yaml
+
+    from dqpipe.config import params_from_dict
+
+    data = yaml.safe_load((Path(__file__).resolve().parents[1] / "params.yaml").read_text())
+    data["evaluate"]["success_thresholds_m"] = [0.01, 0.05]
+    with pytest.raises(ConfigError, match=r"must include 0.02 .*add it to the list"):
+        params_from_dict(data)

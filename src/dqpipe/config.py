@@ -282,7 +282,20 @@ def params_from_dict(data: dict) -> Params:
     """Validate a parsed ``params.yaml`` mapping. Raises ConfigError on the first problem."""
     params = _build(Params, data, "")
     _check_objects(params.objects)
+    _check_evaluate(params.evaluate)
     return params
+
+
+SUCCESS_RADIUS_M = 0.02
+"""The paper's success radius: ``success_pose`` and the reports' headline rate use it."""
+
+
+def _check_evaluate(evaluate: EvaluateParams) -> None:
+    if not any(abs(t - SUCCESS_RADIUS_M) < 1e-12 for t in evaluate.success_thresholds_m):
+        raise ConfigError(
+            f"evaluate.success_thresholds_m={list(evaluate.success_thresholds_m)} must include {SUCCESS_RADIUS_M} "
+            "(the success radius of success_pose and of the reports): add it to the list"
+        )
 
 
 def _check_objects(objects: ObjectsParams) -> None:

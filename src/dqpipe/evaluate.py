@@ -17,6 +17,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from dqpipe.config import SUCCESS_RADIUS_M
 from dqpipe.manipulation import grasp_and_carry_home
 from dqpipe.stats import success_key, summarize, summarize_per_object, summarize_reach  # noqa: F401 (re-exported)
 from dqpipe.task import EpisodeSpec
@@ -124,7 +125,7 @@ def run_episode(env, policy: Policy, spec: EpisodeSpec, *, grasp: bool = False,
     }
     for threshold in success_thresholds_m:
         row[success_key(threshold)] = bool(info["linear_error_m"] < threshold)
-    row["success_pose"] = bool(info["linear_error_m"] < 0.02 and info["angle_error_rad"] < success_threshold_rad)
+    row["success_pose"] = bool(info["linear_error_m"] < SUCCESS_RADIUS_M and info["angle_error_rad"] < success_threshold_rad)
     if grasp:
         unwrapped = env.unwrapped
         outcome = grasp_and_carry_home(unwrapped.robot, unwrapped.world, unwrapped.task.object_body)

@@ -38,6 +38,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from dqpipe.errors import AssetError
+from dqpipe.physics import TIME_STEP_S
 from dqpipe.io import atomic_dir, write_json_atomic
 
 Decomposition = Literal["vhacd", "coacd"]
@@ -435,7 +436,7 @@ def urdf_text(object_id: str, mass: MassProperties, contact: ContactParams) -> s
 # Resting pose: drop test
 # ----------------------------------------------------------------------------------------------
 
-SIM_HZ = 240.0
+SIM_HZ = 1.0 / TIME_STEP_S
 
 # Candidate start orientations (x, y, z, w), the scan's upright first: the six faces of a box down.
 _S = math.sqrt(0.5)

@@ -31,13 +31,14 @@ from typing import Sequence
 import numpy as np
 import pybullet as p
 
+from dqpipe.physics import TIME_STEP_S
 from dqpipe.errors import AssetError
 
 Vec3 = tuple[float, float, float]
 QuatXYZW = tuple[float, float, float, float]
 
 IDENTITY_QUAT_XYZW: QuatXYZW = (0.0, 0.0, 0.0, 1.0)
-DEFAULT_TIME_STEP_S = 1.0 / 240.0
+DEFAULT_TIME_STEP_S = TIME_STEP_S
 GRAVITY_M_S2 = 9.81
 
 
