@@ -206,6 +206,7 @@ stages:
       - src/dqpipe/learn/agent.py
       - src/dqpipe/learn/buffer.py
       - src/dqpipe/learn/encoder.py
+      - src/dqpipe/learn/policy.py
       - src/dqpipe/manipulation.py
       - src/dqpipe/oracle.py
       - src/dqpipe/physics.py

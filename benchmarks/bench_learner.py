@@ -12,6 +12,7 @@ timed rounds, for every thread count asked for. Prints one JSON object.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import statistics
@@ -24,6 +25,7 @@ from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.logger import Logger
 
+from dqpipe.config import load_params
 from dqpipe.learn.agent import make_agent
 
 VECTOR_DIM = 9  # tcp and target: position (3) + a 6-D rotation
@@ -82,8 +84,11 @@ def build_sb3(env: gym.Env, buffer_size: int, batch_size: int, rng: np.random.Ge
 
 
 def build_ours(env: gym.Env, buffer_size: int, batch_size: int, rng: np.random.Generator, **options) -> SAC:
-    model = make_agent(env, learning_rate=3e-4, batch_size=batch_size, buffer_size=buffer_size, learning_starts=0,
-                       train_freq=1, gradient_steps=1, gamma=0.99, tau=0.005, device="cpu", seed=0, **options)
+    """params.yaml's ``sac`` with the benchmark's sizes; ``options``: SacParams fields or make_agent's layout."""
+    layout = {k: options.pop(k) for k in ("encoder_strides", "encoder_kernel_sizes") if k in options}
+    sac = dataclasses.replace(load_params().sac, batch_size=batch_size, buffer_size=buffer_size, learning_starts=0,
+                              train_freq=1, device="cpu", **options)
+    model = make_agent(env, sac, 0, **layout)
     buf = model.replay_buffer
     _fill_random(buf.observations, rng)
     buf.actions[...] = rng.uniform(-1, 1, buf.actions.shape)
@@ -92,11 +97,12 @@ def build_ours(env: gym.Env, buffer_size: int, batch_size: int, rng: np.random.G
     return model
 
 
-# make_agent's defaults are "ours"; the others are ablations of one choice each.
+# params.yaml's sac is "ours"; the others are ablations of one choice each.
 VARIANTS = {
     "ours": {},
+    "ours_aux_encoder": dict(encoder="aux"),
     "sb3_default": None,
-    "ours_fp32": dict(bf16=False),
+    "ours_fp32": dict(precision="fp32"),
     "ours_no_augment": dict(augment=False),
     "ours_prev_encoder_3x3_s2211": dict(encoder_strides=(2, 2, 1, 1), encoder_kernel_sizes=(3, 3, 3, 3)),
 }

@@ -6,7 +6,9 @@ privileged 7-D target): a point that moves by the action towards a target, rewar
 
 from __future__ import annotations
 
+import dataclasses
 import pickle
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -15,8 +17,10 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import DictReplayBuffer
 
+from dqpipe.config import load_params
 from dqpipe.errors import ConfigError
-from dqpipe.learn.agent import ImageSAC, SharedEncoderSACPolicy, make_agent, random_shift
+from dqpipe.learn.agent import ImageSAC, make_agent
+from dqpipe.learn.policy import SharedEncoderSACPolicy, random_shift
 from dqpipe.learn.buffer import CompactDictReplayBuffer, check_buffer_fits
 from dqpipe.learn.encoder import ImageEncoder
 
@@ -51,6 +55,10 @@ class PointReachEnv(gym.Env):
         self.n_env_steps = 0
         self._rng = np.random.default_rng(0)
 
+    def oracle_action(self) -> np.ndarray:
+        """The straight step towards the target (the scripted reference the warm-up may follow)."""
+        return np.clip((self._target - self._point) / self.step_m, -1.0, 1.0).astype(np.float32)
+
     def _obs(self) -> dict[str, np.ndarray]:
         quat_xyzw = np.array([0, 0, 0, 1], np.float32)
         images = self._rng.integers(0, 128, IMG, dtype=np.uint8)
@@ -82,13 +90,17 @@ class PointReachEnv(gym.Env):
         return self._obs(), -dist, terminated, truncated, {}
 
 
-def _agent(env: gym.Env, seed: int = 0, **overrides) -> ImageSAC:
-    kwargs = dict(
-        learning_rate=1e-3, batch_size=16, buffer_size=400, learning_starts=40, train_freq=1, gradient_steps=1,
-        gamma=0.95, tau=0.05, device="cpu", seed=seed, features_dim=16,
-    )
-    kwargs.update(overrides)
-    return make_agent(env, **kwargs)
+ROOT = Path(__file__).resolve().parents[1]
+SMALL_SAC = dict(
+    learning_rate=1e-3, batch_size=16, buffer_size=400, learning_starts=40, train_freq=1, gradient_steps=1,
+    gamma=0.95, tau=0.05, device="cpu", features_dim=16,
+)
+
+
+def _agent(env: gym.Env, seed: int = 0, available_bytes=None, **overrides) -> ImageSAC:
+    """A small agent: params.yaml's ``sac`` with SMALL_SAC and ``overrides`` (any SacParams field)."""
+    sac = dataclasses.replace(load_params(ROOT / "params.yaml").sac, **{**SMALL_SAC, **overrides})
+    return make_agent(env, sac, seed, available_bytes=available_bytes)
 
 
 # -- buffer -----------------------------------------------------------------------------------------
@@ -371,3 +383,50 @@ def test_seeded_cpu_runs_give_identical_weights():
     first, second = run(), run()
     for key in first:
         assert th.equal(first[key], second[key]), key
+
+
+def test_aux_head_learns_to_locate_the_target_and_feeds_the_actor():
+    """The images of PointReachEnv encode the target's x: the aux loss reaches the encoder, and trained with
+    it the estimate of the target-minus-TCP error is far better than without it (weight 0)."""
+    losses = {}
+    for weight in (0.0, 1.0):
+        env = PointReachEnv()
+        model = _agent(env, encoder="aux", aux_weight=weight, learning_starts=40)
+        model.learn(400)
+        data = model.replay_buffer.sample(128)
+        with th.no_grad():
+            losses[weight] = model.policy.aux_loss(model.policy.encode(data.observations["images"]), data.observations).item()
+    assert losses[1.0] < 0.8 * losses[0.0]  # only the target x is in the images: the rest is not predictable
+    policy = model.policy
+    assert policy.aux_head is not None and policy.aux_head.out_features == 7
+    assert policy.actor.latent_pi[0].in_features == policy.features_dim + 7 + 7  # features, tcp, the estimate
+    policy.zero_grad(set_to_none=True)
+    policy.aux_loss(policy.encode(data.observations["images"]), data.observations).backward()
+    assert all(p.grad is not None for p in policy.encoder.parameters())
+    obs = {k: th.as_tensor(v[None]) for k, v in env.reset(seed=1)[0].items()}
+    features = policy.encode(obs["images"])
+    th.testing.assert_close(policy.actor_input(features, obs)[:, -7:], policy.aux_head(features))
+
+
+def test_state_check_gives_the_actor_the_true_target_relative_to_the_tcp():
+    env = PointReachEnv()
+    model = _agent(env, encoder="state", learning_starts=1000)
+    obs = {k: th.as_tensor(v[None]) for k, v in env.reset(seed=2)[0].items()}
+    features = model.policy.encode(obs["images"])
+    error = model.policy.actor_input(features, obs)[:, -7:]
+    expected = obs["target"] - obs["tcp"]
+    expected[:, :3] *= 10.0
+    th.testing.assert_close(error, expected)
+
+
+def test_oracle_warmup_fills_the_buffer_with_noisy_demonstrations():
+    env = PointReachEnv()
+    model = _agent(env, warmup="oracle", warmup_noise=0.1, learning_starts=200)
+    model.learn(200)
+    buffer = model.replay_buffer
+    starts = buffer.has_transition  # the slots where a transition (observation, action) starts
+    tcp, target = buffer.observations["tcp"][starts, :3], buffer.observations["target"][starts, :3]
+    oracle = np.clip((target - tcp) / env.step_m, -1, 1)
+    residual = buffer.actions[starts] - oracle
+    saturated = np.abs(oracle) > 0.8  # clipping to [-1, 1] biases the noise there
+    assert abs(residual[~saturated].mean()) < 0.03 and 0.07 < residual[~saturated].std() < 0.13

@@ -205,18 +205,12 @@ class TrainingRun:
         )
         fine_tuning = state is None and self.init_model is not None
         # Every check (the replay buffer's memory guard among them) runs before any old output is touched.
+        continuing = self.init_model is not None
         self.model = make_agent(
-            env, learning_rate=sac.learning_rate, batch_size=sac.batch_size, buffer_size=sac.buffer_size,
+            env, sac, self.params.seed, tensorboard_log=str(self.paths.run_dir / "tb"),
             # Fine-tuning continues a trained agent: no second random warm-up, only enough of its own
             # transitions to fill a batch before the first update.
-            learning_starts=sac.batch_size if self.init_model is not None else sac.learning_starts,
-            warmup="policy" if self.init_model is not None else sac.warmup, warmup_noise=sac.warmup_noise,
-            train_freq=sac.train_freq, gradient_steps=sac.gradient_steps,
-            gamma=sac.gamma, tau=sac.tau, device=sac.device, seed=self.params.seed, features_dim=sac.features_dim,
-            augment=sac.augment, bf16={"auto": "auto", "bf16": True, "fp32": False}[sac.precision],
-            asymmetric=sac.asymmetric, encoder_signal=sac.encoder, aux_weight=sac.aux_weight,
-            initial_ent_coef=sac.initial_ent_coef,
-            tensorboard_log=str(self.paths.run_dir / "tb"),
+            learning_starts=sac.batch_size if continuing else None, warmup="policy" if continuing else None,
         )
         if state is None:
             self._set_aside_stale_run()
