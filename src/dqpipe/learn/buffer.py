@@ -22,14 +22,14 @@ Assumes ``n_envs == 1`` (one env, no vectorised collection); raises otherwise.
 
 Images (3-D uint8 keys, (C, H, W) in the observation space) are stored channels-last, (H, W, C) per
 slot, and sampled as (B, C, H, W) tensors *viewing* channels-last memory: the encoder's convolutions
-want that order, and converting channel-first uint8 to channels-last bf16 cost ~17 ms per 256 images
-here vs ~2 ms for a plain dtype conversion. ``observations[key]`` of an image key is therefore
+want that order, and converting channel-first uint8 to channels-last bf16 costs several times a plain
+dtype conversion (``benchmarks/RESULTS.md``). ``observations[key]`` of an image key is therefore
 (buffer_size, H, W, C).
 
 DrQ random shift (``augment_pad`` > 0): ``sample`` crops every sampled image (obs and next_obs
 independently) at its own random offset in [-pad, pad] pixels from the edge-replicated image while
 gathering the batch, i.e. the augmentation is the batch gather itself (a few slice copies per image,
-~5 ms for 512 images of 6×84×84, instead of ~30 ms for a separate pad-and-crop pass) and the ring
+instead of a separate pad-and-crop pass) and the ring
 stays unpadded (one observation per slot). Offsets come from the buffer's seeded Generator.
 
 Flags follow SB3: ``dones`` is 1 at the last step of an episode, ``timeouts`` is 1 where that end was a

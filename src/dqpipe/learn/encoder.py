@@ -8,14 +8,12 @@ Input: uint8 images (B, C, H, W) with values 0..255 (for dqpipe: 3 cameras × (g
 first). The encoder divides by 255 itself (folded into the first conv's weights), so callers pass the
 raw uint8 tensors from the buffer. Images already in channels_last memory order (as
 ``CompactDictReplayBuffer`` returns them) are converted to the compute dtype in one cheap elementwise
-copy; channel-first contiguous images need a layout-changing copy (~9× slower on CPU).
+copy; channel-first contiguous images need a layout-changing copy (several times slower on CPU).
 
 Default layout (8×8 stride 4, then two 3×3 stride 1; Nature-DQN's first layer): at 84×84 it leaves
 16×16 positions (as many as the previous DrQ-style (3×3 s2, s2, s1, s1) stack) but its first
 activation map is 20×20 instead of 41×41, and that map's ReLU, ReLU-backward and the first conv's
-backward dominated the update. Measured here (bf16, batch 256 with grad + 256 without, fwd+bwd,
-2 threads): 42 ms vs 103 ms for (3×3: s2, s2, s1, s1); (4×4 s4, 3×3 ×3) gave 50 ms (15×15),
-(3×3 s2, s2, s2, s1) 85 ms but only 7×7 positions.
+backward dominated the update (timings: ``benchmarks/RESULTS.md``).
 """
 
 from __future__ import annotations
@@ -120,8 +118,8 @@ class ImageEncoder(nn.Module):
         # One copy: uint8 → compute dtype (integers 0..255 are exact in bf16) in the conv memory layout.
         dtype = th.bfloat16 if bf16 else th.float32
         if self.channels_last and images.is_contiguous(memory_format=th.channels_last):
-            # Already NHWC in memory: a plain elementwise conversion of the NHWC view (~2 ms for 256
-            # images here; ``.to(memory_format=channels_last)`` took a ~5x slower path for the same copy).
+            # Already NHWC in memory: a plain elementwise conversion of the NHWC view
+            # (``.to(memory_format=channels_last)`` takes a slower path for the same copy).
             x = images.permute(0, 2, 3, 1).to(dtype).permute(0, 3, 1, 2)
         else:
             x = images.to(dtype=dtype, memory_format=th.channels_last if self.channels_last else th.contiguous_format)

@@ -60,8 +60,8 @@ def random_shift(images: th.Tensor, pad: int) -> th.Tensor:
     replicating the edges (= pad by ``pad`` with edge values, crop back to H×W at a random offset).
     Offsets come from torch's RNG.
 
-    On CPU the crops are numpy slice copies (torch's uint8 ``index_select`` on the H/W axes measured
-    ~10× slower here); on other devices one gather from an unfolded view.
+    On CPU the crops are numpy slice copies (torch's uint8 ``index_select`` on the H/W axes is much
+    slower there); on other devices one gather from an unfolded view.
     """
     if pad <= 0:
         return images
