@@ -1,7 +1,7 @@
 # The pipeline: assets -> scene -> training -> evaluation -> report. Params live in params.yaml.
 stages:
   fetch:
-    cmd: python stages/fetch.py
+    cmd: python stages/fetch.py --ycb-raw data/ycb/raw --robotiq-raw data/robotiq/raw
     deps:
       - stages/fetch.py
       - src/dqpipe/__init__.py
@@ -20,7 +20,7 @@ stages:
       - data/ycb/raw
       - data/robotiq/raw
   convert:
-    cmd: python stages/convert.py
+    cmd: python stages/convert.py --ycb-raw data/ycb/raw --objects-dir data/ycb/objects --objects-manifest data/ycb/objects.json
     deps:
       - stages/convert.py
       - src/dqpipe/__init__.py
@@ -40,7 +40,7 @@ stages:
       - data/ycb/objects
       - data/ycb/objects.json
   scene:
-    cmd: python stages/scene.py
+    cmd: python stages/scene.py --robotiq-raw data/robotiq/raw --objects-manifest data/ycb/objects.json --out-dir data/scene --previews-dir plots/scene
     deps:
       - stages/scene.py
       - src/dqpipe/__init__.py
@@ -73,7 +73,7 @@ stages:
       - data/scene
       - plots/scene
   pretrain:
-    cmd: python stages/pretrain.py
+    cmd: python stages/pretrain.py --scene-dir data/scene --objects-manifest data/ycb/objects.json --run-dir models/pretrain --metrics-dir metrics/pretrain
     deps:
       - stages/pretrain.py
       - src/dqpipe/__init__.py
@@ -130,7 +130,7 @@ stages:
           persist: true
           x: step
   finetune:
-    cmd: python stages/finetune.py
+    cmd: python stages/finetune.py --scene-dir data/scene --objects-manifest data/ycb/objects.json --pretrain-dir models/pretrain --run-dir models/finetune --metrics-dir metrics/finetune
     deps:
       - stages/finetune.py
       - src/dqpipe/__init__.py
@@ -187,7 +187,7 @@ stages:
           persist: true
           x: step
   evaluate:
-    cmd: python stages/evaluate.py
+    cmd: python stages/evaluate.py --scene-dir data/scene --objects-manifest data/ycb/objects.json --model models/finetune/best_model.zip --metrics-dir metrics
     deps:
       - stages/evaluate.py
       - src/dqpipe/__init__.py
@@ -238,7 +238,7 @@ stages:
       - metrics/eval_episodes.csv:
           cache: false
   report:
-    cmd: python stages/report.py
+    cmd: python stages/report.py --metrics-dir metrics --out-dir reports --lock dvc.lock
     deps:
       - stages/report.py
       - src/dqpipe/__init__.py

@@ -4,19 +4,21 @@ Per object: collision hulls, a decimated textured render mesh, a URDF whose orig
 mass, and the resting pose found by a drop test (see dqpipe.assets.ycb).
 """
 
-from pathlib import Path
 
 from dqpipe.cli import run_stage
 from dqpipe.config import Params
 
 
-def main(params: Params) -> None:
+PATHS = {"ycb_raw": "data/ycb/raw", "objects_dir": "data/ycb/objects", "objects_manifest": "data/ycb/objects.json"}
+
+
+def main(params: Params, paths) -> None:
     # Imported here, after the params are validated: bad params fail fast, before PyBullet or torch load.
     from dqpipe.assets.ycb import convert_all, write_manifest
 
-    manifest = convert_all(Path("data/ycb/raw"), Path("data/ycb/objects"), params.objects.all_ids(), params.convert)
-    write_manifest(Path("data/ycb/objects.json"), manifest)
+    manifest = convert_all(paths.ycb_raw, paths.objects_dir, params.objects.all_ids(), params.convert)
+    write_manifest(paths.objects_manifest, manifest)
 
 
 if __name__ == "__main__":
-    raise SystemExit(run_stage(main, "Convert the raw YCB scans into URDF objects with collision hulls and resting poses."))
+    raise SystemExit(run_stage(main, PATHS, "Convert the raw YCB scans into URDF objects with collision hulls and resting poses."))

@@ -89,3 +89,32 @@ def test_the_closure_sees_function_local_imports(tmp_path):
     script.write_text("def main():\n    from dqpipe.evaluate import evaluate_agent\n")
     closure = {p.relative_to(PACKAGE).as_posix() for p in import_closure(script)}
     assert {"evaluate.py", "stats.py", "manipulation.py", "env.py", "learn/agent.py"} <= closure
+
+
+def _entries(stage: dict, *sections: str) -> list[str]:
+    out = []
+    for section in sections:
+        for entry in stage.get(section, []):
+            out.append(entry if isinstance(entry, str) else next(iter(entry)))
+    return out
+
+
+def test_stage_paths_come_from_the_dvc_yaml_cmd():
+    """Each stage script's paths are passed by dvc.yaml's cmd (one place), and each is a declared dep or out."""
+    import importlib.util
+    import shlex
+
+    stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
+    for name, stage in stages.items():
+        spec = importlib.util.spec_from_file_location(f"stage_{name}", ROOT / "stages" / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        words = shlex.split(stage["cmd"])
+        given = dict(zip(words[2::2], words[3::2]))
+        assert set(given) == {f"--{key.replace('_', '-')}" for key in module.PATHS}, name
+        declared = _entries(stage, "deps", "outs", "metrics", "plots")
+        for option, path in given.items():
+            if path == "dvc.lock":
+                continue  # the report's provenance: DVC's own file, not a dep
+            assert any(path == d or d.startswith(path.rstrip("/") + "/") or path.startswith(d.rstrip("/") + "/")
+                       for d in declared), f"{name}: {option} {path} is neither a dep nor an out"

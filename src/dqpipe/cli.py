@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable
+from pathlib import Path
 
 from dqpipe.config import Params, load_params
 from dqpipe.errors import DqpipeError
@@ -28,9 +29,18 @@ def exit_status(action: Callable[[], None]) -> int:
     return 0
 
 
-def run_stage(main: Callable[[Params], None], description: str, argv: list[str] | None = None) -> int:
-    """Parse ``--params``, load and validate them, and run ``main``, with :func:`exit_status`'s errors."""
+def run_stage(main: Callable[[Params, argparse.Namespace], None], paths: dict[str, str], description: str,
+              argv: list[str] | None = None) -> int:
+    """Parse ``--params`` and the stage's paths, load and validate the params, and run ``main(params, paths)``
+    with :func:`exit_status`'s errors.
+
+    ``paths`` maps each path option (``scene_dir`` becomes ``--scene-dir``) to its default; ``dvc.yaml``'s
+    ``cmd`` passes every one, so the paths a stage reads and writes are written in ``dvc.yaml`` alone and
+    ``main`` receives them as ``Path``s.
+    """
     parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--params", default="params.yaml", help="path to params.yaml")
+    for name, default in paths.items():
+        parser.add_argument(f"--{name.replace('_', '-')}", dest=name, type=Path, default=Path(default), metavar="PATH")
     args = parser.parse_args(argv)
-    return exit_status(lambda: main(load_params(args.params)))
+    return exit_status(lambda: main(load_params(args.params), args))
