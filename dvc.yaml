@@ -26,6 +26,8 @@ stages:
       - src/dqpipe/__init__.py
       - src/dqpipe/assets/__init__.py
       - src/dqpipe/assets/catalogue.py
+      - src/dqpipe/assets/mesh.py
+      - src/dqpipe/assets/resting.py
       - src/dqpipe/assets/ycb.py
       - src/dqpipe/cli.py
       - src/dqpipe/config.py

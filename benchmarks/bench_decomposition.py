@@ -22,7 +22,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import ConvexHull, cKDTree
 
-from dqpipe.assets.ycb import decompose, load_scan, scan_files, solid_of
+from dqpipe.assets.mesh import decompose, load_scan, scan_files, solid_of
 
 DEFAULT_OBJECTS = ("061_foam_brick", "011_banana", "025_mug")
 METHODS = (

@@ -11,7 +11,9 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from dqpipe.assets.ycb import convert_all, read_obj_groups, remove_yaw_xyzw, scan_files, write_manifest
+from dqpipe.assets.mesh import read_obj_groups, scan_files
+from dqpipe.assets.resting import remove_yaw_xyzw
+from dqpipe.assets.ycb import convert_all, write_manifest
 from dqpipe.config import ConvertParams
 from dqpipe.errors import AssetError
 

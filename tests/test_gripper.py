@@ -12,7 +12,6 @@ import pytest
 import trimesh
 
 from dqpipe.assets.catalogue import ycb_objects
-from dqpipe.assets.robot import build_robot_urdf
 from dqpipe.sim.world import World
 from dqpipe.sim.gripper import Gripper
 

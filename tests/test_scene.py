@@ -1,6 +1,5 @@
 """The scene stage's checks and outputs, on the small real scene."""
 
-import dataclasses
 import json
 
 import cv2

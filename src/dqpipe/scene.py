@@ -13,7 +13,6 @@ Outputs: ``out_dir`` (robot.urdf, robot.json, meshes/, scene.json) and ``preview
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 

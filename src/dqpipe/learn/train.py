@@ -41,7 +41,7 @@ from dqpipe.config import Params
 from dqpipe.env import ReachEnv
 from dqpipe.evaluate import agent_policy, run_episodes, summarize_reach
 from dqpipe.io import write_json_atomic, write_text_atomic
-from dqpipe.learn.agent import ImageSAC, make_agent
+from dqpipe.learn.agent import make_agent
 from dqpipe.task import episode_list
 
 STAGES = ("pretrain", "finetune")
