@@ -250,7 +250,16 @@ stages:
       - src/dqpipe/config.py
       - src/dqpipe/errors.py
       - src/dqpipe/io.py
-      - src/dqpipe/report.py
+      - src/dqpipe/report/__init__.py
+      - src/dqpipe/report/aggregate.py
+      - src/dqpipe/report/cli.py
+      - src/dqpipe/report/figures.py
+      - src/dqpipe/report/inputs.py
+      - src/dqpipe/report/markdown.py
+      - src/dqpipe/report/paper.py
+      - src/dqpipe/report/provenance.py
+      - src/dqpipe/report/single.py
+      - src/dqpipe/report/statistics.py
       - src/dqpipe/stats.py
       - metrics/eval.json
       - metrics/eval_per_object.json

@@ -76,7 +76,8 @@ def test_editing_the_report_retrains_nothing():
     stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
     for name in ("pretrain", "finetune", "evaluate"):
         deps = [d if isinstance(d, str) else next(iter(d)) for d in stages[name]["deps"]]
-        assert not covered(PACKAGE / "report.py", deps), name
+        for module in (PACKAGE / "report").glob("*.py"):
+            assert not covered(module, deps), (name, module.name)
 
 
 def test_bytecode_is_not_an_input():

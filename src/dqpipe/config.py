@@ -22,8 +22,12 @@ REWARDS = ("dq", "euler")
 """Pose-error representations (``reward``): the paper's comparison."""
 REWARD_FORMS = ("eq9", "progress")
 """Reward forms (``reward_form``): the paper's Eq. 9, or potential-based progress."""
+REWARD_LABELS = {"dq": "DQ", "euler": "Euler"}
+REWARD_COLOURS = {"dq": "tab:blue", "euler": "tab:orange"}
+REWARD_FORM_LABELS = {"eq9": "Eq. 9", "progress": "progress"}
 ENCODER_SIGNALS = ("critic", "aux", "state")
 """What shapes the actor's view (``sac.encoder``): see :class:`SacParams`."""
+assert set(REWARD_LABELS) == set(REWARD_COLOURS) == set(REWARDS) and set(REWARD_FORM_LABELS) == set(REWARD_FORMS)
 
 
 def _positive(value: float) -> str | None:

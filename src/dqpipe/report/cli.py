@@ -1,0 +1,52 @@
+"""The command line: ``python -m dqpipe.report aggregate ...`` and ``python -m dqpipe.report table ...``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+
+from dqpipe.cli import exit_status
+from dqpipe.errors import DqpipeError
+from dqpipe.report.aggregate import build_aggregate, write_run_table
+from dqpipe.report.inputs import load_run, runs_from_exp_show
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m dqpipe.report aggregate --runs DIR... [--experiments exp.json] --out DIR``, or
+    ``python -m dqpipe.report table --runs DIR... --out table.csv``."""
+    parser = argparse.ArgumentParser(prog="python -m dqpipe.report", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    agg = sub.add_parser("aggregate", help="Fig. 3 and Table III over several runs (seeds) per reward")
+    agg.add_argument("--runs", nargs="*", default=[], type=Path, help="run folders, each holding metrics/ and params.yaml")
+    agg.add_argument("--experiments", type=Path, help="output of `dvc exp show --json` (Table III only: no curves)")
+    agg.add_argument("--out", type=Path, default=Path("reports/aggregate"))
+    agg.add_argument("--window", type=int, default=20, help="episodes in the rolling mean of Fig. 3")
+    agg.add_argument("--band", choices=("minmax", "std"), default="minmax", help="band over seeds in Fig. 3")
+    tab = sub.add_parser("table", help="one row per run: errors beside blind, shuffled images and validation")
+    tab.add_argument("--runs", nargs="+", type=Path, required=True, help="run folders, each holding metrics/ and params.yaml")
+    tab.add_argument("--out", type=Path, required=True, help="the CSV to write")
+    args = parser.parse_args(argv)
+
+    if args.command == "table":
+        def table() -> None:
+            rows = write_run_table(args.runs, args.out)
+            print(f"report: {len(rows)} runs -> {args.out}")
+
+        return exit_status(table)
+
+    def aggregate() -> None:
+        runs = [load_run(d) for d in args.runs]
+        if args.experiments is not None:
+            try:
+                exp_show = json.loads(args.experiments.read_text())
+            except (FileNotFoundError, json.JSONDecodeError):
+                raise DqpipeError(f"{args.experiments} is not readable JSON: write it with `dvc exp show --json > {args.experiments}`") from None
+            runs += runs_from_exp_show(exp_show)
+        path = build_aggregate(runs, args.out, smoothing_window=args.window, band=args.band)
+        print(f"report: {len(runs)} runs -> {path}")
+
+    return exit_status(aggregate)
+
+

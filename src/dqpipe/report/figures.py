@@ -1,0 +1,166 @@
+"""Figures. Each takes plain data and a path, draws on its own ``matplotlib.figure.Figure`` (Agg, no pyplot
+state) and saves a PNG."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from dqpipe.config import REWARD_COLOURS, REWARD_LABELS
+from dqpipe.report.inputs import ERROR_METRICS, TRAINING_STAGES, TrainingCurve
+from dqpipe.report.paper import PAPER_GRASP_SUCCESS, PAPER_TABLE_III
+from dqpipe.report.statistics import band_over_seeds, smoothed_curve, wilson_interval
+
+FIGURES = {
+    "training_reward": "training_reward.png",
+    "table_iii": "table_iii.png",
+    "grasp_success": "grasp_success.png",
+    "validation": "validation.png",
+}
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Figures. Each takes plain data and a path, draws on its own Figure and saves a PNG.
+
+def _save(fig: Figure, path: Path) -> None:
+    fig.tight_layout()
+    fig.savefig(path, format="png", dpi=110, metadata={"Software": None})
+
+
+def _reward_colour(reward: str) -> str:
+    return REWARD_COLOURS.get(reward, "tab:gray")
+
+
+def plot_training_reward(curves: Mapping[str, Sequence[TrainingCurve]], path: Path, *, window: int,
+                         band: str = "minmax") -> None:
+    """Fig. 3: smoothed episode return vs env step, one line per reward; a band over seeds when several.
+
+    ``band`` is ``minmax`` (range over seeds) or ``std`` (mean ± one standard deviation over seeds).
+    """
+    fig = Figure(figsize=(7.0, 4.0))
+    ax = fig.add_subplot()
+    boundaries = []
+    for reward, runs in sorted(curves.items()):
+        colour = _reward_colour(reward)
+        label = REWARD_LABELS.get(reward, reward)
+        smoothed = [(c.steps, smoothed_curve(c, window)) for c in runs if len(c.steps)]
+        if not smoothed:
+            continue
+        boundaries += [c.finetune_start_step for c in runs]
+        if len(smoothed) == 1:
+            ax.plot(*smoothed[0], color=colour, label=label)
+            continue
+        b = band_over_seeds(smoothed)
+        low, high = (b["min"], b["max"]) if band == "minmax" else (b["mean"] - b["std"], b["mean"] + b["std"])
+        ax.plot(b["step"], b["mean"], color=colour, label=f"{label} (mean of {len(smoothed)} seeds)")
+        ax.fill_between(b["step"], low, high, color=colour, alpha=0.25, linewidth=0,
+                        label=f"{label} {'min–max' if band == 'minmax' else '± std'} over seeds")
+    if boundaries:
+        ax.axvline(float(np.median(boundaries)), color="k", linestyle="--", linewidth=0.8, label="fine-tuning starts")
+    ax.set_xlabel("env step (pre-training, then fine-tuning)")
+    ax.set_ylabel(f"episode return (rolling mean of {window})")
+    ax.set_title("Reward during training (cf. paper Fig. 3)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    _save(fig, path)
+
+
+def plot_table_iii(rows: Mapping[str, Mapping], path: Path) -> None:
+    """Table III as bars: final linear and angle error with 95 % intervals, agent and oracle per reward.
+
+    ``rows``: ``{reward: {"agent"|"oracle": {metric: {mean, ci95_low, ci95_high}}}}``; the paper's values
+    are drawn beside as markers for every reward in :data:`PAPER_TABLE_III`.
+    """
+    rewards = sorted(set(rows) | set(PAPER_TABLE_III))
+    fig = Figure(figsize=(8.0, 3.6))
+    x = np.arange(len(rewards))
+    width = 0.28
+    for i, (metric, label) in enumerate(ERROR_METRICS):
+        ax = fig.add_subplot(1, 2, i + 1)
+        for j, (policy, hatch) in enumerate((("agent", None), ("oracle", "//"))):
+            for k, reward in enumerate(rewards):
+                entry = (rows.get(reward) or {}).get(policy, {}).get(metric)
+                if entry is None:
+                    continue
+                mean = entry["mean"]
+                err = [[max(mean - entry["ci95_low"], 0.0)], [max(entry["ci95_high"] - mean, 0.0)]]
+                ax.bar(x[k] + (j - 0.5) * width, mean, width, yerr=err, capsize=3, hatch=hatch,
+                       color=_reward_colour(reward), edgecolor="k", alpha=0.85 if policy == "agent" else 0.4,
+                       label=f"ours: {policy}")
+        paper = [PAPER_TABLE_III.get(r, {}).get(metric, math.nan) for r in rewards]
+        ax.scatter(x + 1.5 * width, paper, marker="D", color="k", zorder=3, label="paper Table III")
+        ax.set_xticks(x, [REWARD_LABELS.get(r, r) for r in rewards])
+        ax.set_ylabel(label)
+        ax.set_ylim(bottom=0)
+        ax.grid(axis="y", alpha=0.3)
+        ax.set_title(f"final {label} (95 % CI)", fontsize=10)
+        handles, labels = ax.get_legend_handles_labels()
+        unique = dict(zip(labels, handles))
+        ax.legend(unique.values(), unique.keys(), fontsize=7)
+    _save(fig, path)
+
+
+def plot_grasp_success(metrics: Mapping, path: Path, *, confidence: float = 0.95) -> None:
+    """Fig. 4: grasp success per object and overall, agent vs oracle; held-out objects in a second panel.
+
+    Error bars are Wilson intervals over each bar's episodes. The paper's overall value for this run's
+    reward is drawn as a marker (source: :data:`PAPER_GRASP_SOURCE`).
+    """
+    panels = [("trained objects", metrics)]
+    if metrics.get("held_out"):
+        panels.append(("held-out objects", metrics["held_out"]))
+    fig = Figure(figsize=(max(6.0, 1.0 + 0.9 * sum(len(p.get("per_object", {})) + 1 for _, p in panels)), 4.0))
+    reward = metrics.get("reward")
+    for i, (title, section) in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), i + 1)
+        labels = list(section.get("per_object", {})) + ["overall"]
+        x = np.arange(len(labels))
+        for j, (policy, colour) in enumerate((("agent", _reward_colour(reward)), ("oracle", "tab:gray"))):
+            source = section if policy == "agent" else section.get("oracle")
+            if not source:
+                continue
+            rates, lows, highs = [], [], []
+            for label in labels:
+                part = source if label == "overall" else source.get("per_object", {}).get(label, {})
+                rate = part.get("grasp", {}).get("success_rate", math.nan)
+                low, high = wilson_interval(rate, int(part.get("episodes", 0)), confidence)
+                rates.append(rate)
+                lows.append(rate - low if math.isfinite(low) else 0.0)
+                highs.append(high - rate if math.isfinite(high) else 0.0)
+            ax.bar(x + (j - 0.5) * 0.38, rates, 0.38, yerr=[lows, highs], capsize=2, color=colour, edgecolor="k",
+                   label=f"{policy}" + (f" ({REWARD_LABELS.get(reward, reward)})" if policy == "agent" else ""))
+        if reward in PAPER_GRASP_SUCCESS and i == 0:
+            mean, spread = PAPER_GRASP_SUCCESS[reward]
+            ax.errorbar([x[-1] + 0.45], [mean], yerr=[spread], fmt="D", color="k", capsize=3,
+                        label="paper (authors' script)")
+        ax.set_xticks(x, [lab.split("_", 1)[-1] for lab in labels], rotation=45, ha="right", fontsize=8)
+        ax.set_ylim(0, 1.05)
+        ax.set_ylabel("grasp success rate")
+        ax.set_title(f"Manipulation task: {title}", fontsize=10)
+        ax.grid(axis="y", alpha=0.3)
+        ax.legend(fontsize=7)
+    _save(fig, path)
+
+
+def plot_validation(validations: Mapping[str, Mapping[str, np.ndarray]], finetune_start_step: float, path: Path) -> None:
+    """Validation errors (final linear and angle error) vs env step, fine-tuning offset after pre-training."""
+    fig = Figure(figsize=(7.0, 3.4))
+    for i, (metric, label) in enumerate(ERROR_METRICS):
+        ax = fig.add_subplot(1, 2, i + 1)
+        for stage, marker in zip(TRAINING_STAGES, ("o", "s")):
+            v = validations.get(stage)
+            if v is None or not len(v["step"]):
+                continue
+            offset = finetune_start_step if stage == "finetune" else 0.0
+            ax.plot(v["step"] + offset, v[metric], marker=marker, label=stage)
+        ax.set_xlabel("env step")
+        ax.set_ylabel(label)
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle("Validation during training", fontsize=10)
+    _save(fig, path)

@@ -1,0 +1,177 @@
+"""Reading metrics files of real runs. A missing file is an AssetError that names the stage which writes it."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from dqpipe.errors import AssetError
+
+TRAINING_STAGES = ("pretrain", "finetune")
+ERROR_METRICS = (("linear_error_m", "linear error (m)"), ("angle_error_rad", "angle error (rad)"))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Reading metrics files. A missing file is an AssetError that names the stage which writes it.
+
+def _missing(path: Path, stage: str) -> AssetError:
+    return AssetError(f"{path} not found: run `dvc repro {stage}` first (the report reads metrics files only)")
+
+
+def read_evaluation(metrics_dir: Path) -> dict:
+    """``eval.json`` with ``eval_per_object.json``'s per-object figures merged in as ``per_object``
+    (under the agent, ``oracle``, ``held_out`` and ``held_out.oracle`` sections)."""
+    metrics = read_json(Path(metrics_dir) / "eval.json", "evaluate")
+    for key, value in metrics.pop("run", {}).items():  # the evaluate stage keeps reward, seed, model under "run"
+        metrics.setdefault(key, value)
+    per_object_path = Path(metrics_dir) / "eval_per_object.json"
+    if per_object_path.exists():
+        per_object = read_json(per_object_path, "evaluate")
+        sections = {"train": metrics, "held_out": metrics.get("held_out")}
+        for split, section in sections.items():
+            if section is None or split not in per_object:
+                continue
+            section["per_object"] = per_object[split].get("agent", {})
+            if "oracle" in section:
+                section["oracle"]["per_object"] = per_object[split].get("oracle", {})
+    return metrics
+
+
+def read_json(path: Path, stage: str) -> dict:
+    """A metrics JSON file; AssetError naming ``stage`` when it is missing or unreadable."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise _missing(path, stage) from None
+    except json.JSONDecodeError:
+        raise AssetError(f"{path} is not valid JSON: re-run `dvc repro {stage}`") from None
+
+
+def read_csv_columns(path: Path, stage: str, numeric: Sequence[str]) -> dict[str, np.ndarray]:
+    """The ``numeric`` columns of a metrics CSV as float arrays (empty arrays for a header-only file)."""
+    path = Path(path)
+    try:
+        with path.open(newline="") as handle:
+            reader = csv.DictReader(handle)
+            rows = list(reader)
+            header = reader.fieldnames or []
+    except FileNotFoundError:
+        raise _missing(path, stage) from None
+    absent = [c for c in numeric if c not in header]
+    if absent:
+        raise AssetError(f"{path} has no column {absent[0]!r}: re-run `dvc repro {stage}`")
+    return {c: np.array([float(r[c]) for r in rows], dtype=np.float64) for c in numeric}
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainingCurve:
+    """Episode returns against env steps, pre-training then fine-tuning on one step axis.
+
+    ``finetune_start_step`` is where fine-tuning begins on that axis (its own steps are offset by it).
+    """
+
+    steps: np.ndarray
+    returns: np.ndarray
+    stage: np.ndarray  # "pretrain" | "finetune" per episode
+    finetune_start_step: float
+
+
+def read_training_curve(metrics_dir: Path) -> TrainingCurve:
+    """Pre-training and fine-tuning episodes of one run, fine-tuning steps offset after pre-training's."""
+    metrics_dir = Path(metrics_dir)
+    pre = read_csv_columns(metrics_dir / "pretrain" / "episodes.csv", "pretrain", ("step", "return"))
+    fine = read_csv_columns(metrics_dir / "finetune" / "episodes.csv", "finetune", ("step", "return"))
+    summary_path = metrics_dir / "pretrain" / "summary.json"
+    pretrain_steps = read_json(summary_path, "pretrain").get("steps") if summary_path.exists() else None
+    last_pre = float(pre["step"].max()) if len(pre["step"]) else 0.0
+    offset = float(pretrain_steps) if pretrain_steps is not None else last_pre
+    # Fine-tuning counts its own steps from 0; if a learner ever continues the counter, don't offset twice.
+    if len(fine["step"]) and fine["step"].min() > last_pre:
+        offset = 0.0
+    return TrainingCurve(
+        steps=np.concatenate([pre["step"], fine["step"] + offset]),
+        returns=np.concatenate([pre["return"], fine["return"]]),
+        stage=np.array(["pretrain"] * len(pre["step"]) + ["finetune"] * len(fine["step"])),
+        finetune_start_step=offset if offset else last_pre,
+    )
+
+
+def read_validation(metrics_dir: Path, stage: str) -> dict[str, np.ndarray]:
+    return read_csv_columns(Path(metrics_dir) / stage / "validation.csv", stage,
+                            ("step", "mean_return", "linear_error_m", "angle_error_rad"))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Runs and experiments for the aggregate report.
+
+@dataclasses.dataclass(frozen=True)
+class RunMetrics:
+    """One training run's evaluation (eval.json) and, where its folder was given, its training curve."""
+
+    name: str
+    reward: str
+    seed: int | None
+    eval: dict
+    curve: TrainingCurve | None = None
+
+
+def load_run(run_dir: Path) -> RunMetrics:
+    """A run folder holding ``metrics/`` (and ``params.yaml``), e.g. from ``dvc exp apply`` + copy."""
+    run_dir = Path(run_dir)
+    metrics = read_evaluation(run_dir / "metrics")
+    raw = {}
+    if (run_dir / "params.yaml").exists():
+        raw = yaml.safe_load((run_dir / "params.yaml").read_text()) or {}
+    reward = metrics.get("reward", raw.get("reward"))
+    if reward is None:
+        raise AssetError(f"{run_dir}: neither metrics/eval.json nor params.yaml names the reward: re-run `dvc repro evaluate`")
+    return RunMetrics(name=run_dir.name, reward=reward, seed=metrics.get("seed", raw.get("seed")), eval=metrics,
+                      curve=read_training_curve(run_dir / "metrics"))
+
+
+def _file_data(files: Mapping | None, path: str) -> dict | None:
+    entry = (files or {}).get(path) or {}
+    return entry.get("data") if isinstance(entry, Mapping) else None
+
+
+def runs_from_exp_show(exp_show: Sequence[Mapping], eval_path: str = "metrics/eval.json") -> list[RunMetrics]:
+    """Runs from ``dvc exp show --json`` (DVC 3.x): baseline revisions and their experiments.
+
+    The format is a list of revisions ``{rev, name, data: {params, metrics, ...}, error, experiments}``; each
+    ``experiments`` is null or a list of ranges ``{name, revs: [same revision shape], executor}``. Revisions
+    without ``metrics/eval.json`` (not evaluated, failed, queued) are skipped; so is the workspace when it
+    only repeats a committed revision's metrics (same file content). Curves are not in that output: they stay None.
+    """
+    entries = []
+    for top in exp_show:
+        entries.append(top)
+        for exp_range in top.get("experiments") or ():
+            for rev in exp_range.get("revs") or ():
+                entries.append({**rev, "name": rev.get("name") or exp_range.get("name")})
+    # A committed revision's name beats "workspace" when both report the same file.
+    entries.sort(key=lambda e: e.get("rev") == "workspace")
+    runs, seen = [], set()
+    for entry in entries:
+        data = entry.get("data") or {}
+        metrics = _file_data(data.get("metrics"), eval_path)
+        if entry.get("error") or not metrics:
+            continue
+        key = json.dumps(metrics, sort_keys=True)
+        if key in seen:  # the workspace and its baseline commit often report the very same file
+            continue
+        seen.add(key)
+        params = _file_data(data.get("params"), "params.yaml") or {}
+        reward = metrics.get("reward", params.get("reward"))
+        if reward is None:
+            continue
+        rev = str(entry.get("rev", "?"))
+        name = entry.get("name") or (rev[:7] if len(rev) == 40 else rev)
+        runs.append(RunMetrics(name=name, reward=reward, seed=metrics.get("seed", params.get("seed")), eval=metrics))
+    return runs

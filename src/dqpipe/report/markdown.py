@@ -1,0 +1,160 @@
+"""The markdown of the reports: tables, intervals, the params block."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+
+import yaml
+
+from dqpipe.config import REWARD_LABELS
+from dqpipe.report.figures import FIGURES
+from dqpipe.report.inputs import ERROR_METRICS, TRAINING_STAGES
+from dqpipe.report.paper import PAPER_GRASP_SOURCE, PAPER_GRASP_SUCCESS, PAPER_TABLE_III
+
+DEFAULT_PARAMS_SECTIONS = ("seed", "reward", "reward_form", "objects", "env", "reward_params", "sac", "pretrain", "finetune", "evaluate")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Markdown.
+
+def _fmt(value: float, digits: int = 3) -> str:
+    return "n/a" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
+
+
+def fmt_interval(entry: Mapping | None, digits: int = 3) -> str:
+    """``mean ± half-width (n=…)`` of an eval.json / seed_interval entry."""
+    if not entry:
+        return "n/a"
+    if entry["n"] < 2:  # one value has no interval; "± 0" would claim a certainty it doesn't have
+        return f"{_fmt(entry['mean'], digits)} (n={entry['n']}, no interval)"
+    half = (entry["ci95_high"] - entry["ci95_low"]) / 2
+    return f"{_fmt(entry['mean'], digits)} ± {_fmt(half, digits)} (n={entry['n']})"
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def table_iii_markdown(metrics: Mapping) -> str:
+    """The paper's Table III beside this run's agent and oracle (mean ± 95 % CI half-width)."""
+    reward = metrics["reward"]
+    label = REWARD_LABELS.get(reward, reward)
+    rows = []
+    for metric, name in ERROR_METRICS:
+        rows.append([name, _fmt(PAPER_TABLE_III["dq"][metric], 2), _fmt(PAPER_TABLE_III["euler"][metric], 2),
+                     fmt_interval(metrics["reach"][metric]),
+                     fmt_interval((metrics.get("oracle") or {}).get("reach", {}).get(metric))])
+    return _table(["final error", "paper DQ", "paper Euler", f"ours: agent ({label})", "ours: oracle"], rows)
+
+
+def reach_markdown(section: Mapping) -> str:
+    """Errors and success rates of the agent and the oracle in one eval.json section."""
+    oracle = section.get("oracle") or {}
+    rows = []
+    for metric, name in ERROR_METRICS:
+        rows.append([name, fmt_interval(section["reach"][metric]), fmt_interval(oracle.get("reach", {}).get(metric))])
+    for key in sorted(k for k in section["reach"] if k.startswith("success_")):
+        rows.append([key.replace("_", " "), _fmt(section["reach"][key], 2), _fmt(oracle.get("reach", {}).get(key, math.nan), 2)])
+    return _table(["metric", "agent", "oracle"], rows)
+
+
+def grasp_markdown(section: Mapping) -> str:
+    """Grasp success per object and overall, agent and oracle, with episode counts."""
+    oracle = section.get("oracle") or {}
+    rows = []
+    for object_id, part in sorted(section.get("per_object", {}).items()):
+        o = oracle.get("per_object", {}).get(object_id, {})
+        rows.append([f"`{object_id}`", str(part.get("episodes", "")), _fmt(part.get("grasp", {}).get("success_rate", math.nan), 2),
+                     _fmt(o.get("grasp", {}).get("success_rate", math.nan), 2)])
+    rows.append(["**overall**", str(section.get("episodes", "")), _fmt(section.get("grasp", {}).get("success_rate", math.nan), 2),
+                 _fmt(oracle.get("grasp", {}).get("success_rate", math.nan), 2)])
+    return _table(["object", "episodes", "agent", "oracle"], rows)
+
+
+def validation_markdown(summaries: Mapping[str, Mapping]) -> str:
+    """The best validated checkpoint of each training stage (summary.json's ``best``)."""
+    rows = []
+    for stage in TRAINING_STAGES:
+        summary = summaries.get(stage)
+        best = (summary or {}).get("best")
+        if not best:
+            rows.append([stage, "n/a", "", "", "", "", ""])
+            continue
+        rows.append([stage, str(summary.get("steps", "")), str(best["step"]), _fmt(best["mean_return"], 2),
+                     _fmt(best["linear_error_m"]), _fmt(best["angle_error_rad"]),
+                     _fmt(best.get("success_pose", math.nan), 2)])
+    return _table(["stage", "steps", "best checkpoint step", "mean return", "linear error (m)", "angle error (rad)",
+                   "pose success"], rows)
+
+
+def params_yaml_block(params: Mapping, sections: Sequence[str]) -> str:
+    """The chosen top-level sections of the params, as a YAML code block."""
+    chosen = {k: _plain(params[k]) for k in sections if k in params}
+    return "```yaml\n" + yaml.safe_dump(chosen, sort_keys=False, default_flow_style=False) + "```"
+
+
+def _plain(value):
+    if isinstance(value, Mapping):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def params_as_dict(params) -> dict:
+    """A validated ``dqpipe.config.Params`` (or an already parsed mapping) as plain YAML-able data."""
+    return _plain(dataclasses.asdict(params)) if dataclasses.is_dataclass(params) else _plain(params)
+
+
+def render_report_markdown(metrics: Mapping, summaries: Mapping[str, Mapping], params: Mapping, *,
+                           revision: Mapping, hashes: Sequence[Mapping], params_sections: Sequence[str],
+                           figures_subdir: str = "figures") -> str:
+    """``report.md`` of one run: every number comes from ``metrics`` (eval.json) and ``summaries``."""
+    reward = metrics["reward"]
+    label = REWARD_LABELS.get(reward, reward)
+    fig = lambda key: f"{figures_subdir}/{FIGURES[key]}"  # noqa: E731
+    out = [f"# dqpipe report: {label} reward, seed {metrics.get('seed')}", ""]
+    out += ["Reproduction of Frau-Alfaro et al., *Robotic approach trajectory using Reinforcement Learning with Dual "
+            "Quaternions*. Generated by the DVC `report` stage from `metrics/` only; do not edit by hand.", ""]
+    if params.get("reward") not in (None, reward):
+        out += [f"> **Stale metrics:** params say `reward: {params['reward']}` but `metrics/eval.json` was produced "
+                f"with `{reward}`: run `dvc repro`.", ""]
+    out += [f"Evaluation: {metrics['episodes']} episodes from episode seed {metrics.get('episode_seed')}, "
+            f"model `{metrics.get('model')}`. Intervals are 95 % t-intervals of the mean (± half-width).", ""]
+    out += ["## Reach task: final error (paper Table III)", "", table_iii_markdown(metrics), "",
+            "Paper values: Frau-Alfaro et al., Table III (their \"Linear reward agent\" row is the Euler baseline). "
+            "The oracle is the scripted controller that steers with the true target on the same episodes.", "",
+            f"![Table III]({fig('table_iii')})", "", "### All reach metrics (trained objects)", "",
+            reach_markdown(metrics), ""]
+    out += ["## Manipulation task: grasp success (paper Fig. 4)", "", grasp_markdown(metrics), ""]
+    paper_lines = [f"{REWARD_LABELS[r]} ≈ {m:.2f} ± {s:.2f}" for r, (m, s) in PAPER_GRASP_SUCCESS.items()]
+    out += ["For context, the paper's grasp success (source: " + PAPER_GRASP_SOURCE + "): " + " vs ".join(paper_lines) + ".", "",
+            f"![Grasp success]({fig('grasp_success')})", ""]
+    held_out = metrics.get("held_out")
+    out += ["## Held-out objects (never trained on)", ""]
+    if held_out:
+        out += [reach_markdown(held_out), "", grasp_markdown(held_out), ""]
+    else:
+        out += ["No held-out evaluation in `metrics/eval.json`.", ""]
+    out += ["## Training", "", f"![Reward during training]({fig('training_reward')})", "",
+            "### Validation (best checkpoint: highest pose success, then lowest linear error)", "",
+            validation_markdown(summaries), "", f"![Validation]({fig('validation')})", ""]
+    out += ["## Provenance", ""]
+    commit = revision.get("commit")
+    if commit:
+        state = {True: " (working tree **dirty**: uncommitted changes besides pipeline outputs)", False: " (clean)"}
+        out += [f"- git revision: `{commit}`" + state.get(revision.get("dirty"), "")]
+    else:
+        out += ["- git revision: unknown (not a git checkout)"]
+    if hashes:
+        for h in hashes:
+            state = "" if h["matches"] is None else (" (matches the file)" if h["matches"] else " (**differs** from the file: re-run `dvc repro`)")
+            out += [f"- dvc.lock, {h['role']} `{h['path']}`: md5 `{h['md5']}`{state}"]
+    else:
+        out += ["- dvc.lock: no entry for the inputs (run `dvc repro evaluate` to record their hashes)"]
+    out += ["", "### Parameters", "", params_yaml_block(params, params_sections), ""]
+    return "\n".join(out)

@@ -1,0 +1,93 @@
+"""Statistics over runs: smoothing, intervals over seeds, Wilson intervals of rates, Table III over seeds."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+from scipy import stats
+
+from dqpipe.errors import DqpipeError
+from dqpipe.stats import interval
+from dqpipe.report.inputs import ERROR_METRICS, RunMetrics, TRAINING_STAGES, TrainingCurve
+
+# ---------------------------------------------------------------------------------------------------------------
+# Statistics.
+
+def rolling_mean(values: Sequence[float], window: int) -> np.ndarray:
+    """Trailing mean over the last ``window`` values (fewer at the start), same length as ``values``."""
+    if window < 1:
+        raise ValueError("window must be >= 1")
+    values = np.asarray(values, dtype=np.float64)
+    cumsum = np.concatenate([[0.0], np.cumsum(values)])
+    idx = np.arange(1, len(values) + 1)
+    start = np.maximum(idx - window, 0)
+    return (cumsum[idx] - cumsum[start]) / (idx - start)
+
+
+def smoothed_curve(curve: TrainingCurve, window: int) -> np.ndarray:
+    """Rolling mean of the returns, restarted at fine-tuning so the two phases are not averaged together."""
+    out = np.empty_like(curve.returns)
+    for stage in TRAINING_STAGES:
+        mask = curve.stage == stage
+        out[mask] = rolling_mean(curve.returns[mask], window)
+    return out
+
+
+def seed_interval(values: Sequence[float], confidence: float = 0.95) -> dict:
+    """:func:`dqpipe.stats.interval` over ``values``, one per seed."""
+    return interval(values, confidence)
+
+
+def wilson_interval(rate: float, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval of a success rate measured on ``n`` episodes."""
+    if n <= 0 or not math.isfinite(rate):
+        return (math.nan, math.nan)
+    z = float(stats.norm.ppf(0.5 + confidence / 2))
+    centre = (rate + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(rate * (1 - rate) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    # The interval always contains the rate; rounding would otherwise put it just outside at 0 or 1.
+    return (min(rate, max(0.0, centre - half)), max(rate, min(1.0, centre + half)))
+
+
+def band_over_seeds(curves: Sequence[tuple[np.ndarray, np.ndarray]], points: int = 200) -> dict[str, np.ndarray]:
+    """Mean, std, min and max over several (steps, smoothed returns) curves on their common step range."""
+    lo = max(float(s[0]) for s, _ in curves)
+    hi = min(float(s[-1]) for s, _ in curves)
+    if hi <= lo:
+        raise DqpipeError("the runs' training curves share no step range: aggregate runs of the same length")
+    grid = np.linspace(lo, hi, points)
+    stacked = np.stack([np.interp(grid, s, r) for s, r in curves])
+    return {"step": grid, "mean": stacked.mean(0), "std": stacked.std(0, ddof=1) if len(curves) > 1 else np.zeros(points),
+            "min": stacked.min(0), "max": stacked.max(0), "n": np.full(points, len(curves))}
+
+
+
+def aggregate_table_iii(runs: Sequence[RunMetrics], split: str = "train") -> dict:
+    """Per reward and policy: each run's mean error, then the mean and t-interval over runs (seeds).
+
+    ``split`` is ``train`` (eval.json's top level) or ``held_out``. Also aggregates the grasp success rate.
+    Returns ``{reward: {"runs": n, "agent"|"oracle": {metric: seed_interval}}}``.
+    """
+    table: dict = {}
+    for reward in sorted({r.reward for r in runs}):
+        chosen = [r for r in runs if r.reward == reward]
+        sections = [_split(r.eval, split) for r in chosen]
+        pairs = [(s, s.get("oracle")) for s in sections if s is not None]
+        row = {"runs": len(pairs), "seeds": sorted(r.seed for r in chosen if r.seed is not None)}
+        for policy, pick in (("agent", 0), ("oracle", 1)):
+            found = [p[pick] for p in pairs if p[pick] is not None]
+            if not found:
+                continue
+            row[policy] = {m: seed_interval([f["reach"][m]["mean"] for f in found]) for m, _ in ERROR_METRICS}
+            grasps = [f["grasp"]["success_rate"] for f in found if "grasp" in f]
+            if grasps:
+                row[policy]["grasp_success_rate"] = seed_interval(grasps)
+        if row["runs"]:
+            table[reward] = row
+    return table
+
+
+def _split(metrics: Mapping, split: str) -> Mapping | None:
+    return metrics if split == "train" else metrics.get(split)
