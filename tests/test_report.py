@@ -20,7 +20,7 @@ from dqpipe.report import (
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN_OBJECTS = ("005_tomato_soup_can", "061_foam_brick")
 HELD_OUT = ("077_rubiks_cube",)
-EPISODE_COLUMNS = "step,episode,return,length,object_id,termination,linear_error_m,angle_error_rad"
+EPISODE_COLUMNS = "step,episode,return,length,object_id,table_contacts,knock_overs,ik_failures,linear_error_m,angle_error_rad"
 VALIDATION_COLUMNS = ("step,mean_return,linear_error_m,angle_error_rad,euler_error_rad,"
                       "success_10mm,success_20mm,success_50mm,success_pose")
 PARAMS = {"seed": 1, "reward": "dq", "objects": {"pretrain": TRAIN_OBJECTS[1], "train": list(TRAIN_OBJECTS),
@@ -49,7 +49,7 @@ def section(linear, angle, grasp, objects, episodes_per_object=2):
 
 
 def write_run(root: Path, *, reward="dq", seed=1, linear=0.2468, angle=0.5791, grasp=0.25, held_out=True,
-              pretrain_steps=200, finetune_steps=100, return_offset=0.0) -> Path:
+              pretrain_steps=200, finetune_steps=100, return_offset=0.0, baselines=True) -> Path:
     """A metrics/ tree and params.yaml as the training and evaluate stages write them."""
     metrics = root / "metrics"
     for stage in ("pretrain", "finetune"):
@@ -57,6 +57,12 @@ def write_run(root: Path, *, reward="dq", seed=1, linear=0.2468, angle=0.5791, g
     ev = {"episodes": 4, "episode_seed": 20240501, "reward": reward, "seed": seed, "model": "models/finetune/best_model.zip",
           **section(linear, angle, grasp, TRAIN_OBJECTS)}
     ev["oracle"] = section(0.0123, 0.0045, 0.75, TRAIN_OBJECTS)
+    if baselines:  # the evaluate stage's do-nothing and blind policies and the camera check
+        ev["baselines"] = {"do_nothing": section(0.3041, 0.8213, 0.0, TRAIN_OBJECTS),
+                           "blind": section(0.0921, 0.8432, 0.0, TRAIN_OBJECTS)}
+        ev["ablation"] = {"shuffled_images": section(0.1357, 0.7, 0.0, TRAIN_OBJECTS)}
+        for part in (*ev["baselines"].values(), *ev["ablation"].values()):
+            part.pop("per_object")
     if held_out:
         ev["held_out"] = section(linear + 0.1, angle + 0.2, 0.0, HELD_OUT, episodes_per_object=4)
         ev["held_out"]["oracle"] = section(0.04, 0.11, 0.5, HELD_OUT, episodes_per_object=4)
@@ -70,7 +76,7 @@ def write_run(root: Path, *, reward="dq", seed=1, linear=0.2468, angle=0.5791, g
     for stage, steps in (("pretrain", pretrain_steps), ("finetune", finetune_steps)):
         rows = [EPISODE_COLUMNS]
         for e, step in enumerate(range(10, steps + 1, 10), start=1):
-            rows.append(f"{step},{e},{-20.0 + 0.05 * step + return_offset},10,{TRAIN_OBJECTS[e % 2]},truncated,0.3,0.5")
+            rows.append(f"{step},{e},{-20.0 + 0.05 * step + return_offset},10,{TRAIN_OBJECTS[e % 2]},0,0,0,0.3,0.5")
         (metrics / stage / "episodes.csv").write_text("\n".join(rows) + "\n")
         val = [VALIDATION_COLUMNS] + [f"{s},{-5.0 + s / 100},{0.3 - s / 2000},{0.6 - s / 1000},0.6,0,0,0,0"
                                       for s in range(100, steps + 1, 100)]
@@ -104,6 +110,10 @@ def test_report_has_valid_figures_and_the_numbers_of_the_files(tmp_path):
     assert "| 0.71 |" in linear_row and "0.247 ± 0.020 (n=4)" in linear_row and "0.012 ± 0.020 (n=4)" in linear_row
     angle_row = next(line for line in text.splitlines() if line.startswith("| angle error (rad) | 0.80 | 1.45 |"))
     assert "0.579 ± 0.100 (n=4)" in angle_row
+    # ... and beside the baselines and the camera check, on the same episodes.
+    header = next(line for line in text.splitlines() if line.startswith("| final error | paper DQ |"))
+    assert "do nothing" in header and "blind (one fixed pose)" in header and "shuffled images" in header
+    assert "0.304 ± 0.020 (n=4)" in linear_row and "0.092 ± 0.020 (n=4)" in linear_row and "0.136 ± 0.020" in linear_row
     assert PAPER_TABLE_III["euler"]["angle_error_rad"] == 1.45
     # Grasp per object and overall, the held-out section and the paper's grasp numbers with their source.
     assert "| `061_foam_brick` | 2 | 0.75 | 1.00 |" in text
@@ -208,6 +218,10 @@ def test_aggregate_over_two_rewards_and_three_seeds(tmp_path):
     assert euler["angle_error_rad"]["mean"] == pytest.approx(1.4)
     assert dq["grasp_success_rate"]["mean"] == pytest.approx(0.75)
     assert dq["grasp_success_rate"]["ci95_high"] - 0.75 == pytest.approx(0.621033, abs=1e-5)
+    # The baselines and the camera check aggregate over the same runs.
+    assert table["dq"]["blind"]["linear_error_m"]["mean"] == pytest.approx(0.0921)
+    assert table["dq"]["do_nothing"]["linear_error_m"]["n"] == 3
+    assert table["euler"]["shuffled_images"]["linear_error_m"]["mean"] == pytest.approx(0.1357)
     # The oracle is the same in every run: zero spread.
     assert table["dq"]["oracle"]["linear_error_m"]["mean"] == pytest.approx(0.0123)
     assert table["dq"]["oracle"]["linear_error_m"]["ci95_high"] == pytest.approx(0.0123)

@@ -12,7 +12,7 @@ from dqpipe.errors import AssetError, DqpipeError
 from dqpipe.io import atomic_dir, write_json_atomic
 from dqpipe.config import REWARD_LABELS
 from dqpipe.report.figures import FIGURES, plot_table_iii, plot_training_reward
-from dqpipe.report.inputs import ERROR_METRICS, RunMetrics, TrainingCurve, read_evaluation, read_json, read_validation
+from dqpipe.report.inputs import ERROR_METRICS, POLICY_LABELS, RunMetrics, TrainingCurve, read_evaluation, read_json, read_validation
 from dqpipe.report.markdown import _fmt, _table, fmt_interval
 from dqpipe.report.paper import PAPER_GRASP_SOURCE, PAPER_GRASP_SUCCESS, PAPER_TABLE_III
 from dqpipe.report.statistics import aggregate_table_iii
@@ -27,18 +27,17 @@ def aggregate_markdown(table: Mapping, held_out: Mapping, runs: Sequence[RunMetr
         if not tab:
             continue
         out += [f"## {title}", ""]
+        policies = [p for p in POLICY_LABELS if any(p in tab.get(r, {}) for r in tab)]
         rows = []
         for metric, name in ERROR_METRICS:
             for reward in ("dq", "euler"):
-                rows.append([name, REWARD_LABELS[reward], _fmt(PAPER_TABLE_III[reward][metric], 2) if tab is table else "",
-                             fmt_interval(tab.get(reward, {}).get("agent", {}).get(metric)),
-                             fmt_interval(tab.get(reward, {}).get("oracle", {}).get(metric))])
+                rows.append([name, REWARD_LABELS[reward], _fmt(PAPER_TABLE_III[reward][metric], 2) if tab is table else ""]
+                            + [fmt_interval(tab.get(reward, {}).get(p, {}).get(metric)) for p in policies])
         for reward in ("dq", "euler"):
             paper = PAPER_GRASP_SUCCESS[reward]
-            rows.append(["grasp success", REWARD_LABELS[reward], f"≈ {paper[0]:.2f} ± {paper[1]:.2f} †" if tab is table else "",
-                         fmt_interval(tab.get(reward, {}).get("agent", {}).get("grasp_success_rate"), 2),
-                         fmt_interval(tab.get(reward, {}).get("oracle", {}).get("grasp_success_rate"), 2)])
-        out += [_table(["metric", "reward", "paper", "ours: agent", "ours: oracle"], rows), ""]
+            rows.append(["grasp success", REWARD_LABELS[reward], f"≈ {paper[0]:.2f} ± {paper[1]:.2f} †" if tab is table else ""]
+                        + [fmt_interval(tab.get(reward, {}).get(p, {}).get("grasp_success_rate"), 2) for p in policies])
+        out += [_table(["metric", "reward", "paper"] + [f"ours: {POLICY_LABELS[p]}" for p in policies], rows), ""]
     out += ["Paper errors: Frau-Alfaro et al., Table III. † " + PAPER_GRASP_SOURCE + ".", "",
             f"![Table III]({figures_subdir}/{FIGURES['table_iii']})", ""]
     if with_curves:

@@ -11,7 +11,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from dqpipe.config import REWARD_COLOURS, REWARD_LABELS
-from dqpipe.report.inputs import ERROR_METRICS, TRAINING_STAGES, TrainingCurve
+from dqpipe.report.inputs import ERROR_METRICS, POLICY_LABELS, TRAINING_STAGES, TrainingCurve
 from dqpipe.report.paper import PAPER_GRASP_SUCCESS, PAPER_TABLE_III
 from dqpipe.report.statistics import band_over_seeds, smoothed_curve, wilson_interval
 
@@ -72,27 +72,30 @@ def plot_training_reward(curves: Mapping[str, Sequence[TrainingCurve]], path: Pa
 def plot_table_iii(rows: Mapping[str, Mapping], path: Path) -> None:
     """Table III as bars: final linear and angle error with 95 % intervals, agent and oracle per reward.
 
-    ``rows``: ``{reward: {"agent"|"oracle": {metric: {mean, ci95_low, ci95_high}}}}``; the paper's values
+    ``rows``: ``{reward: {policy: {metric: {mean, ci95_low, ci95_high}}}}`` with the policies of
+    :data:`~dqpipe.report.inputs.POLICY_LABELS` (agent, camera check, baselines, oracle); the paper's values
     are drawn beside as markers for every reward in :data:`PAPER_TABLE_III`.
     """
     rewards = sorted(set(rows) | set(PAPER_TABLE_III))
-    fig = Figure(figsize=(8.0, 3.6))
+    policies = [p for p in POLICY_LABELS if any(p in (rows.get(r) or {}) for r in rewards)]
+    fig = Figure(figsize=(9.0, 3.8))
     x = np.arange(len(rewards))
-    width = 0.28
+    width = 0.8 / (len(policies) + 1)
+    hatches = {"agent": None, "shuffled_images": "xx", "do_nothing": "..", "blind": "\\\\", "oracle": "//"}
     for i, (metric, label) in enumerate(ERROR_METRICS):
         ax = fig.add_subplot(1, 2, i + 1)
-        for j, (policy, hatch) in enumerate((("agent", None), ("oracle", "//"))):
+        for j, policy in enumerate(policies):
             for k, reward in enumerate(rewards):
                 entry = (rows.get(reward) or {}).get(policy, {}).get(metric)
                 if entry is None:
                     continue
                 mean = entry["mean"]
                 err = [[max(mean - entry["ci95_low"], 0.0)], [max(entry["ci95_high"] - mean, 0.0)]]
-                ax.bar(x[k] + (j - 0.5) * width, mean, width, yerr=err, capsize=3, hatch=hatch,
-                       color=_reward_colour(reward), edgecolor="k", alpha=0.85 if policy == "agent" else 0.4,
-                       label=f"ours: {policy}")
+                ax.bar(x[k] - 0.4 + (j + 0.5) * width, mean, width, yerr=err, capsize=2, hatch=hatches.get(policy),
+                       color=_reward_colour(reward), edgecolor="k", alpha=0.85 if policy == "agent" else 0.35,
+                       label=f"ours: {POLICY_LABELS[policy]}")
         paper = [PAPER_TABLE_III.get(r, {}).get(metric, math.nan) for r in rewards]
-        ax.scatter(x + 1.5 * width, paper, marker="D", color="k", zorder=3, label="paper Table III")
+        ax.scatter(x - 0.4 + (len(policies) + 0.5) * width, paper, marker="D", color="k", zorder=3, label="paper Table III")
         ax.set_xticks(x, [REWARD_LABELS.get(r, r) for r in rewards])
         ax.set_ylabel(label)
         ax.set_ylim(bottom=0)

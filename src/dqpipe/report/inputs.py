@@ -14,6 +14,23 @@ import yaml
 from dqpipe.errors import AssetError
 
 TRAINING_STAGES = ("pretrain", "finetune")
+POLICY_LABELS = {
+    "agent": "agent",
+    "shuffled_images": "agent, shuffled images",
+    "do_nothing": "do nothing",
+    "blind": "blind (one fixed pose)",
+    "oracle": "oracle",
+}
+"""The policies an evaluation section holds, in the order the reports show them."""
+
+
+def policy_sections(section: Mapping | None) -> dict[str, Mapping]:
+    """The agent's, the baselines' and the camera check's summaries of one eval.json section, by policy."""
+    if not section:
+        return {}
+    found = {"agent": section, "oracle": section.get("oracle"),
+             **(section.get("baselines") or {}), **(section.get("ablation") or {})}
+    return {name: found[name] for name in POLICY_LABELS if found.get(name)}
 ERROR_METRICS = (("linear_error_m", "linear error (m)"), ("angle_error_rad", "angle error (rad)"))
 
 

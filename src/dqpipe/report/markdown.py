@@ -10,7 +10,7 @@ import yaml
 
 from dqpipe.config import REWARD_LABELS
 from dqpipe.report.figures import FIGURES
-from dqpipe.report.inputs import ERROR_METRICS, TRAINING_STAGES
+from dqpipe.report.inputs import ERROR_METRICS, POLICY_LABELS, TRAINING_STAGES, policy_sections
 from dqpipe.report.paper import PAPER_GRASP_SOURCE, PAPER_GRASP_SUCCESS, PAPER_TABLE_III
 
 DEFAULT_PARAMS_SECTIONS = ("seed", "reward", "reward_form", "objects", "env", "reward_params", "sac", "pretrain", "finetune", "evaluate")
@@ -40,26 +40,30 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 
 
 def table_iii_markdown(metrics: Mapping) -> str:
-    """The paper's Table III beside this run's agent and oracle (mean ± 95 % CI half-width)."""
+    """The paper's Table III beside this run's agent, its camera check and its baselines on the same episodes
+    (mean ± 95 % CI half-width)."""
     reward = metrics["reward"]
     label = REWARD_LABELS.get(reward, reward)
+    policies = policy_sections(metrics)
+    header = ["final error", "paper DQ", "paper Euler"] + [
+        f"ours: {POLICY_LABELS[p]}" + (f" ({label})" if p == "agent" else "") for p in policies]
     rows = []
     for metric, name in ERROR_METRICS:
-        rows.append([name, _fmt(PAPER_TABLE_III["dq"][metric], 2), _fmt(PAPER_TABLE_III["euler"][metric], 2),
-                     fmt_interval(metrics["reach"][metric]),
-                     fmt_interval((metrics.get("oracle") or {}).get("reach", {}).get(metric))])
-    return _table(["final error", "paper DQ", "paper Euler", f"ours: agent ({label})", "ours: oracle"], rows)
+        rows.append([name, _fmt(PAPER_TABLE_III["dq"][metric], 2), _fmt(PAPER_TABLE_III["euler"][metric], 2)]
+                    + [fmt_interval(section["reach"][metric]) for section in policies.values()])
+    return _table(header, rows)
 
 
 def reach_markdown(section: Mapping) -> str:
-    """Errors and success rates of the agent and the oracle in one eval.json section."""
-    oracle = section.get("oracle") or {}
+    """Errors and success rates of every policy (agent, camera check, baselines, oracle) in one eval.json section."""
+    policies = policy_sections(section)
     rows = []
     for metric, name in ERROR_METRICS:
-        rows.append([name, fmt_interval(section["reach"][metric]), fmt_interval(oracle.get("reach", {}).get(metric))])
+        rows.append([name] + [fmt_interval(s["reach"].get(metric)) for s in policies.values()])
     for key in sorted(k for k in section["reach"] if k.startswith("success_")):
-        rows.append([key.replace("_", " "), _fmt(section["reach"][key], 2), _fmt(oracle.get("reach", {}).get(key, math.nan), 2)])
-    return _table(["metric", "agent", "oracle"], rows)
+        rows.append([key.replace("_", " ")] + [_fmt(s["reach"].get(key, math.nan), 2) for s in policies.values()])
+    rows.append(["grasp success"] + [_fmt(s.get("grasp", {}).get("success_rate", math.nan), 2) for s in policies.values()])
+    return _table(["metric"] + [POLICY_LABELS[p] for p in policies], rows)
 
 
 def grasp_markdown(section: Mapping) -> str:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from dqpipe.io import atomic_dir
 from dqpipe.report.figures import FIGURES, plot_grasp_success, plot_table_iii, plot_training_reward, plot_validation
-from dqpipe.report.inputs import TRAINING_STAGES, read_evaluation, read_json, read_training_curve, read_validation
+from dqpipe.report.inputs import TRAINING_STAGES, policy_sections, read_evaluation, read_json, read_training_curve, read_validation
 from dqpipe.report.markdown import DEFAULT_PARAMS_SECTIONS, params_as_dict, render_report_markdown
 from dqpipe.report.provenance import git_revision, lock_hashes
 
@@ -38,7 +38,7 @@ def build_report(metrics_dir: Path, out_dir: Path, params, *, repo_root: Path = 
         figures = tmp / figures_subdir
         figures.mkdir(parents=True)
         plot_training_reward({metrics["reward"]: [curve]}, figures / FIGURES["training_reward"], window=smoothing_window)
-        plot_table_iii({metrics["reward"]: {"agent": metrics["reach"], "oracle": (metrics.get("oracle") or {}).get("reach", {})}},
+        plot_table_iii({metrics["reward"]: {p: s["reach"] for p, s in policy_sections(metrics).items()}},
                        figures / FIGURES["table_iii"])
         plot_grasp_success(metrics, figures / FIGURES["grasp_success"])
         plot_validation(validations, curve.finetune_start_step, figures / FIGURES["validation"])

@@ -10,7 +10,7 @@ from scipy import stats
 
 from dqpipe.errors import DqpipeError
 from dqpipe.stats import interval
-from dqpipe.report.inputs import ERROR_METRICS, RunMetrics, TRAINING_STAGES, TrainingCurve
+from dqpipe.report.inputs import ERROR_METRICS, POLICY_LABELS, RunMetrics, TRAINING_STAGES, TrainingCurve, policy_sections
 
 # ---------------------------------------------------------------------------------------------------------------
 # Statistics.
@@ -68,16 +68,17 @@ def aggregate_table_iii(runs: Sequence[RunMetrics], split: str = "train") -> dic
     """Per reward and policy: each run's mean error, then the mean and t-interval over runs (seeds).
 
     ``split`` is ``train`` (eval.json's top level) or ``held_out``. Also aggregates the grasp success rate.
-    Returns ``{reward: {"runs": n, "agent"|"oracle": {metric: seed_interval}}}``.
+    Returns ``{reward: {"runs": n, policy: {metric: seed_interval}}}`` for each policy of
+    :data:`~dqpipe.report.inputs.POLICY_LABELS` the runs hold (agent, camera check, baselines, oracle).
     """
     table: dict = {}
     for reward in sorted({r.reward for r in runs}):
         chosen = [r for r in runs if r.reward == reward]
-        sections = [_split(r.eval, split) for r in chosen]
-        pairs = [(s, s.get("oracle")) for s in sections if s is not None]
-        row = {"runs": len(pairs), "seeds": sorted(r.seed for r in chosen if r.seed is not None)}
-        for policy, pick in (("agent", 0), ("oracle", 1)):
-            found = [p[pick] for p in pairs if p[pick] is not None]
+        sections = [policy_sections(_split(r.eval, split)) for r in chosen]
+        sections = [s for s in sections if s]
+        row = {"runs": len(sections), "seeds": sorted(r.seed for r in chosen if r.seed is not None)}
+        for policy in POLICY_LABELS:
+            found = [s[policy] for s in sections if policy in s]
             if not found:
                 continue
             row[policy] = {m: seed_interval([f["reach"][m]["mean"] for f in found]) for m, _ in ERROR_METRICS}
