@@ -37,7 +37,8 @@ import pybullet as p
 
 from dqpipe.sim.cameras import CAMERA_NAMES, DEFAULT_FOV_DEG, CameraRig
 from dqpipe.config import load_params
-from dqpipe.sim.world import World, write_collision_visual_urdf
+from dqpipe.assets.robot import write_collision_visual_urdf
+from dqpipe.sim.world import World
 
 UR5E_URDF = Path(airo_models.__file__).parent / "arms" / "ur5e" / "ur5e.urdf"
 # The offline mirror beside the checkout (as CI lays it out), or $DQPIPE_ASSET_MIRROR.

@@ -20,6 +20,7 @@ Frames (all right-handed, metres, radians):
 
 from __future__ import annotations
 
+import copy
 import math
 import re
 import shutil
@@ -116,10 +117,60 @@ def _expand_robotiq_xacro(package_dir: Path) -> ET.Element:
     return ET.fromstring(text)
 
 
-def _parse_airo(path: Path) -> ET.Element:
-    # airo-models uses a drake: attribute prefix it never declares; ElementTree refuses unbound prefixes.
-    text = re.sub(r'\s+drake:[A-Za-z_]+="[^"]*"', "", path.read_text())
+def parse_urdf(path: Path) -> ET.Element:
+    """A URDF's root element. Attributes with a prefix the file never declares (airo-models' ``drake:``) are
+    dropped: ElementTree refuses unbound prefixes, and PyBullet ignores them anyway."""
+    text = path.read_text()
+    declared = set(re.findall(r"xmlns:([A-Za-z_][\w.-]*)\s*=", text))
+    used = set(re.findall(r"\s([A-Za-z_][\w.-]*):[\w.-]+\s*=", text)) - {"xmlns", "xml"} - declared
+    for prefix in sorted(used):
+        text = re.sub(rf'\s+{re.escape(prefix)}:[\w.-]+="[^"]*"', "", text)
     return ET.fromstring(text)
+
+
+def render_collisions(link: ET.Element, material: ET.Element | None) -> None:
+    """Replace a link's visuals by copies of its collision shapes (with ``material``), so that it renders
+    with the far lighter collision meshes: PyBullet's CPU renderer costs time per triangle. A link without
+    collision geometry keeps its visuals."""
+    collisions = link.findall("collision")
+    if not collisions:
+        return
+    for visual in link.findall("visual"):
+        link.remove(visual)
+    for collision in collisions:
+        visual = copy.deepcopy(collision)
+        visual.tag = "visual"
+        visual.attrib.pop("name", None)
+        if material is not None:
+            visual.append(copy.deepcopy(material))
+        link.append(visual)
+
+
+def _material(name: str, rgba: str) -> ET.Element:
+    material = ET.Element("material", name=name)
+    material.append(ET.Element("color", rgba=rgba))
+    return material
+
+
+def write_collision_visual_urdf(src_urdf: str | Path, dst_urdf: str | Path) -> Path:
+    """Write a copy of a URDF whose links render their collision shapes (:func:`render_collisions`), keeping
+    each link's first visual material. Mesh filenames in the copy are absolute, so it can live anywhere."""
+    src = Path(src_urdf)
+    if not src.is_file():
+        raise AssetError(f"URDF {src} not found: run the asset stages first (dvc repro) or fix the path")
+    root = parse_urdf(src)
+    for link in root.iter("link"):
+        visuals = link.findall("visual")
+        if visuals:
+            render_collisions(link, visuals[0].find("material"))
+    for mesh in root.iter("mesh"):
+        name = mesh.get("filename", "")
+        if name and "://" not in name and not Path(name).is_absolute():
+            mesh.set("filename", str((src.parent / name).resolve()))
+    dst = Path(dst_urdf)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    ET.ElementTree(root).write(dst, encoding="unicode")
+    return dst
 
 
 class _MeshCopier:
@@ -216,7 +267,7 @@ def _fixed_joint(name: str, parent: str, child: str, xyz, rpy) -> ET.Element:
 
 
 def _arm_elements(airo_urdf: Path, copier: _MeshCopier, light_meshes: bool) -> list[ET.Element]:
-    root = _parse_airo(airo_urdf)
+    root = parse_urdf(airo_urdf)
     out = []
     for element in root:
         if element.tag == "link":
@@ -224,16 +275,7 @@ def _arm_elements(airo_urdf: Path, copier: _MeshCopier, light_meshes: bool) -> l
             collisions = element.findall("collision")
             collision_meshes = [m for m in (_mesh_of(c) for c in collisions) if m is not None]
             if light_meshes:
-                # Render the collision geometry: ~15x fewer triangles than the visual OBJs.
-                for visual in element.findall("visual"):
-                    element.remove(visual)
-                for collision in collisions:
-                    visual = ET.fromstring(ET.tostring(collision))
-                    visual.tag = "visual"
-                    ET.SubElement(visual, "material", name="ur_grey").append(
-                        ET.Element("color", rgba="0.7 0.7 0.72 1")
-                    )
-                    element.append(visual)
+                render_collisions(element, _material("ur_grey", "0.7 0.7 0.72 1"))
                 visual_meshes = [_mesh_of(v) for v in element.findall("visual")]
             for mesh in [*visual_meshes, *collision_meshes]:
                 if mesh is None:
@@ -263,15 +305,7 @@ def _gripper_elements(package_dir: Path, copier: _MeshCopier, light_meshes: bool
                         shape.remove(material)  # materials belong to visuals only
             collision = element.find("collision")
             if light_meshes:
-                for visual in element.findall("visual"):
-                    element.remove(visual)
-                if collision is not None:
-                    visual = ET.fromstring(ET.tostring(collision))
-                    visual.tag = "visual"
-                    ET.SubElement(visual, "material", name="robotiq_dark").append(
-                        ET.Element("color", rgba="0.2 0.2 0.2 1")
-                    )
-                    element.insert(0, visual)
+                render_collisions(element, _material("robotiq_dark", "0.2 0.2 0.2 1"))
             for shape in [*element.findall("visual"), *element.findall("collision")]:
                 mesh = _mesh_of(shape)
                 if mesh is not None:

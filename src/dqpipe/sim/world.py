@@ -19,11 +19,8 @@ Same calls on two worlds give bit-identical states: PyBullet in DIRECT mode is d
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import math
-import re
-import xml.etree.ElementTree as ET
 from pathlib import Path
 from types import TracebackType
 from typing import Sequence
@@ -428,54 +425,3 @@ def _existing_file(path: str | Path, what: str) -> Path:
     if not path.is_file():
         raise AssetError(f"{what} {path} not found: run the asset stages first (dvc repro) or fix the path")
     return path
-
-
-def write_collision_visual_urdf(src_urdf: str | Path, dst_urdf: str | Path) -> Path:
-    """Write a copy of a URDF whose ``<visual>`` elements are its links' ``<collision>`` elements.
-
-    Why: PyBullet's CPU renderer costs time per triangle, and collision meshes are far lighter than
-    visual meshes. Links without collision geometry keep their visuals; materials are kept.
-    Mesh filenames in the copy are absolute, so it can live anywhere (e.g. a temp folder).
-    """
-    src = _existing_file(src_urdf, "URDF")
-    root = ET.fromstring(_declare_unbound_prefixes(src.read_text()))
-    tree = ET.ElementTree(root)
-    for link in root.iter("link"):
-        collisions = link.findall("collision")
-        visuals = link.findall("visual")
-        if not collisions or not visuals:
-            continue
-        material = visuals[0].find("material")
-        for visual in visuals:
-            link.remove(visual)
-        for collision in collisions:
-            visual = copy.deepcopy(collision)
-            visual.tag = "visual"
-            visual.attrib.pop("name", None)
-            if material is not None:
-                visual.append(copy.deepcopy(material))
-            link.append(visual)
-    for mesh in root.iter("mesh"):
-        name = mesh.get("filename", "")
-        if name and "://" not in name and not Path(name).is_absolute():
-            mesh.set("filename", str((src.parent / name).resolve()))
-    dst = Path(dst_urdf)
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    tree.write(dst, encoding="utf-8", xml_declaration=True)
-    return dst
-
-
-def _declare_unbound_prefixes(xml_text: str) -> str:
-    """Declare attribute prefixes a URDF uses without declaring them (airo-models' ``drake:``).
-
-    Why: ElementTree refuses unbound prefixes, while PyBullet's parser ignores namespaces.
-    """
-    used = set(re.findall(r"\s([A-Za-z_][\w.-]*):[\w.-]+\s*=", xml_text)) - {"xmlns", "xml"}
-    declared = set(re.findall(r"xmlns:([A-Za-z_][\w.-]*)\s*=", xml_text))
-    missing = sorted(used - declared)
-    if not missing:
-        return xml_text
-    for prefix in missing:
-        ET.register_namespace(prefix, f"urn:dqpipe:undeclared:{prefix}")
-    decls = " ".join(f'xmlns:{prefix}="urn:dqpipe:undeclared:{prefix}"' for prefix in missing)
-    return re.sub(r"<robot\b", f"<robot {decls}", xml_text, count=1)
