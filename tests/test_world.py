@@ -13,7 +13,8 @@ import pytest
 import airo_models
 from dqpipe.errors import AssetError
 from dqpipe.config import load_params
-from dqpipe.sim.world import World, write_collision_visual_urdf
+from dqpipe.assets.robot import write_collision_visual_urdf
+from dqpipe.sim.world import World
 
 UR5E_URDF = Path(airo_models.__file__).parent / "arms" / "ur5e" / "ur5e.urdf"
 SCENE = World.kwargs_from_scene(load_params(Path(__file__).resolve().parents[1] / "params.yaml").scene)  # the repository's scene
