@@ -26,3 +26,4 @@ finetune:
   eval_episodes: 2
 evaluate:
   episodes: 4
+  blind_episodes: 20

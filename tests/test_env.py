@@ -1,5 +1,7 @@
 """The reach env on a real PyBullet scene built from the offline mirror."""
 
+from pathlib import Path
+
 import gymnasium
 import numpy as np
 import pytest
@@ -203,3 +205,16 @@ def test_unknown_reward_and_option_are_refused(make_env):
         make_env(reward="typo")
     with pytest.raises(ConfigError, match="unknown env option max_stepz"):
         make_env(max_stepz=3)
+
+
+def test_default_paths_resolve_from_the_project_root(tmp_path, monkeypatch):
+    """Regression: gymnasium.make("dqpipe/ReachUR5e-v0") worked only from the repository root."""
+    from dqpipe.env import project_path
+
+    monkeypatch.chdir(tmp_path)
+    root = Path(__file__).resolve().parents[1]
+    assert project_path("params.yaml") == root / "params.yaml"
+    assert project_path("data/scene") == root / "data" / "scene"
+    (tmp_path / "params.yaml").write_text("local")  # a file where the user runs wins
+    assert project_path("params.yaml") == Path("params.yaml")
+    assert project_path(tmp_path / "elsewhere") == tmp_path / "elsewhere"
