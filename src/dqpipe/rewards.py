@@ -67,12 +67,16 @@ ERROR_MEASURES: dict[str, Callable[..., PoseError]] = {"dq": dq_error, "euler": 
 assert tuple(ERROR_MEASURES) == REWARDS
 
 
+def _lookup(table: dict, name: str, param: str):
+    try:
+        return table[name]
+    except KeyError:
+        raise ConfigError(f"unknown {param} {name!r}: use one of {', '.join(table)}") from None
+
+
 def error_function(name: str) -> Callable[..., PoseError]:
     """The error measure of representation ``name``; an unknown name raises ConfigError listing the valid ones."""
-    try:
-        return ERROR_MEASURES[name]
-    except KeyError:
-        raise ConfigError(f"unknown reward {name!r}: use one of {', '.join(ERROR_MEASURES)}") from None
+    return _lookup(ERROR_MEASURES, name, "reward")
 
 
 def weighted_error(error: PoseError, params: RewardParams) -> float:
@@ -116,10 +120,7 @@ assert tuple(REWARD_FORM_FUNCTIONS) == REWARD_FORMS
 
 def reward_function(form: str) -> Callable[..., float]:
     """The reward form called ``form``; an unknown name raises ConfigError listing the valid ones."""
-    try:
-        return REWARD_FORM_FUNCTIONS[form]
-    except KeyError:
-        raise ConfigError(f"unknown reward_form {form!r}: use one of {', '.join(REWARD_FORM_FUNCTIONS)}") from None
+    return _lookup(REWARD_FORM_FUNCTIONS, form, "reward_form")
 
 
 def reward(error: PoseError, previous: PoseError, params: RewardParams, *, form: str = "eq9",
