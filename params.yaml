@@ -76,6 +76,7 @@ reward_params:
   lambda_d: 3.5
   progress_scale: 30.0               # k of the progress form
   improvement_tolerance: 1.0e-4      # Eq. 9: θ (rad) and d must shrink by more than this to count
+  contact_penalty: 1.0               # progress form: cost of a step touching the table (Eq. 9 has none)
 
 sac:
   learning_rate: 0.0003
@@ -95,7 +96,7 @@ sac:
   encoder: critic                    # critic (encoder trained by the critic loss) | aux (+ target-pose head) | state (actor sees the target)
   aux_weight: 1.0                    # weight of the aux head's loss beside the critic loss
   warmup: random                     # the first learning_starts steps: random actions | oracle (noisy demonstrations)
-  warmup_noise: 0.3                  # std of the Gaussian noise on the oracle's warm-up actions
+  warmup_noise: 0.1                  # std of the oracle warm-up's action noise (at 0.3 the demos never descend: 97 mm final error)
   initial_ent_coef: 1.0              # SAC's α at the start, then auto-tuned (SB3's default: 1)
 
 pretrain:

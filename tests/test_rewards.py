@@ -8,8 +8,10 @@ from dqpipe.config import RewardParams
 from dqpipe.errors import ConfigError
 from dqpipe.rewards import PoseError, dq_error, error_function, euler_error, magnitude, reward, reward_function, weighted_error
 
-PARAMS = RewardParams(eta=3.0, lambda_r=1 / np.pi, lambda_d=3.5, progress_scale=30.0, improvement_tolerance=1e-4)
-EXACT = RewardParams(eta=3.0, lambda_r=1 / np.pi, lambda_d=3.5, progress_scale=30.0, improvement_tolerance=0.0)
+PARAMS = RewardParams(eta=3.0, lambda_r=1 / np.pi, lambda_d=3.5, progress_scale=30.0, improvement_tolerance=1e-4,
+                      contact_penalty=1.0)
+EXACT = RewardParams(eta=3.0, lambda_r=1 / np.pi, lambda_d=3.5, progress_scale=30.0, improvement_tolerance=0.0,
+                     contact_penalty=1.0)
 DOWN = Rotation.from_euler("xyz", [np.pi, 0, 0]).as_quat()  # tool pointing down
 TARGET = (np.array([0.1, -0.5, 0.1]), DOWN)
 
@@ -105,6 +107,13 @@ def test_progress_pays_nothing_for_standing_still_and_is_signed_by_the_step():
     assert reward(here, here, PARAMS, form="progress") == 0.0
     assert reward(PoseError(0.4, 0.05), here, PARAMS, form="progress") > 0
     assert reward(PoseError(0.6, 0.15), here, PARAMS, form="progress") < 0
+
+
+def test_a_table_contact_costs_in_the_progress_form_only():
+    here, closer = PoseError(0.5, 0.1), PoseError(0.4, 0.05)
+    free = reward(closer, here, PARAMS, form="progress")
+    assert reward(closer, here, PARAMS, form="progress", table_contact=True) == pytest.approx(free - PARAMS.contact_penalty)
+    assert reward(closer, here, PARAMS, table_contact=True) == reward(closer, here, PARAMS)  # Eq. 9 as printed
 
 
 def test_eq9_punishes_standing_still_near_the_target_hardest():

@@ -126,6 +126,8 @@ class RewardParams:
     """k of the progress form, reward per unit of E = λr·θ + λd·d."""
     improvement_tolerance: float = dataclasses.field(metadata=_check(_non_negative))
     """Eq. 9 counts θ (rad) or d (length unit) as shrunk only by more than this."""
+    contact_penalty: float = dataclasses.field(metadata=_check(_non_negative))
+    """The progress form's cost of a step in which the robot touches the table."""
 
 
 @dataclasses.dataclass(frozen=True)

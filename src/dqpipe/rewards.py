@@ -19,10 +19,14 @@ Forms (what is paid from the errors E(t) = λr·θ_t + λd·d_t of this step and
   "Shrank" means by more than ``improvement_tolerance`` (θ in rad, d in the representation's
   length unit): a step that does not move the tool (an IK refusal, a blocked arm) otherwise makes
   the sign a coin flip on physics jitter. With the tolerance at 0 this is Eq. 9 to the letter.
-- ``progress`` (ours): r_t = k·(E(t−1) − E(t)), potential-based shaping (Ng, Harada & Russell
-  1999) with potential −k·E. An episode's undiscounted return is k·(E(0) − E(T)): the reduction of
-  the weighted final error that Table III measures. Standing still earns 0, not a lottery, and
-  ending an episode early never pays more than finishing the approach.
+- ``progress`` (ours): r_t = k·(E(t−1) − E(t)) − c·[an arm or gripper link touched the table],
+  potential-based shaping (Ng, Harada & Russell 1999) with potential −k·E, and a contact cost c
+  (``contact_penalty``). Without contacts an episode's undiscounted return is k·(E(0) − E(T)): the
+  reduction of the weighted final error that Table III measures. Standing still earns 0, not a
+  lottery, and ending an episode early never pays more than finishing the approach. The contact cost
+  exists because a finger pressed on the table blocks the arm and makes the next steps' motion
+  unpredictable; pre-training runs without it drifted into such contacts (and away from the target).
+  Eq. 9 as printed has no contact term, so ``eq9`` ignores contacts.
 
 Poses are given in one common frame (the robot base frame in the env): positions in metres,
 quaternions in PyBullet's (x, y, z, w) order. These are pure functions; the task keeps the
@@ -92,13 +96,15 @@ def magnitude(error: PoseError, params: RewardParams) -> float:
     return params.eta * float(np.tanh(1.0 / denominator))
 
 
-def eq9(error: PoseError, previous: PoseError, params: RewardParams, *, rotation_controlled: bool = True) -> float:
+def eq9(error: PoseError, previous: PoseError, params: RewardParams, *, rotation_controlled: bool = True,
+        table_contact: bool = False) -> float:
     """Eq. 9: +magnitude when both θ and d shrank by more than the tolerance, −magnitude otherwise.
 
     ``rotation_controlled=False`` (the env's ``position`` action space, where the orientation
     is held fixed and θ cannot shrink) relaxes the θ condition to "did not grow by more than the
     tolerance"; with the paper's strict condition every step of that action space would be negative.
     """
+    del table_contact  # not in the paper's Eq. 9
     tolerance = params.improvement_tolerance
     if rotation_controlled:
         theta_ok = error.theta < previous.theta - tolerance
@@ -108,10 +114,13 @@ def eq9(error: PoseError, previous: PoseError, params: RewardParams, *, rotation
     return sign * magnitude(error, params)
 
 
-def progress(error: PoseError, previous: PoseError, params: RewardParams, *, rotation_controlled: bool = True) -> float:
-    """k·(E(t−1) − E(t)): positive for a step that reduced the weighted error, 0 for standing still."""
+def progress(error: PoseError, previous: PoseError, params: RewardParams, *, rotation_controlled: bool = True,
+             table_contact: bool = False) -> float:
+    """k·(E(t−1) − E(t)) − c·table_contact: positive for a step that reduced the weighted error, 0 for
+    standing still, ``contact_penalty`` less when the robot touched the table."""
     del rotation_controlled  # a held orientation simply contributes no change
-    return params.progress_scale * (weighted_error(previous, params) - weighted_error(error, params))
+    gain = params.progress_scale * (weighted_error(previous, params) - weighted_error(error, params))
+    return gain - params.contact_penalty * float(table_contact)
 
 
 REWARD_FORM_FUNCTIONS: dict[str, Callable[..., float]] = {"eq9": eq9, "progress": progress}
@@ -124,6 +133,7 @@ def reward_function(form: str) -> Callable[..., float]:
 
 
 def reward(error: PoseError, previous: PoseError, params: RewardParams, *, form: str = "eq9",
-           rotation_controlled: bool = True) -> float:
+           rotation_controlled: bool = True, table_contact: bool = False) -> float:
     """The reward of one step from this step's and the last step's errors, in form ``form``."""
-    return reward_function(form)(error, previous, params, rotation_controlled=rotation_controlled)
+    return reward_function(form)(error, previous, params, rotation_controlled=rotation_controlled,
+                                 table_contact=table_contact)

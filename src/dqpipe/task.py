@@ -229,7 +229,7 @@ class ReachTask:
         self.steps += 1
         error = self.measure(tcp_position, tcp_quat_xyzw, self.target_position, self.target_quat_xyzw)
         reward = self.reward_fn(error, self.previous_error, self.reward_params,
-                                rotation_controlled=self.cfg.action_space == "pose")
+                                rotation_controlled=self.cfg.action_space == "pose", table_contact=table_contact)
         self.previous_error = error
         knocked_over = self.knocked_over()
         self.events["table_contacts"] += table_contact
