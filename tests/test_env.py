@@ -214,7 +214,7 @@ def test_default_paths_resolve_from_the_project_root(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     root = Path(__file__).resolve().parents[1]
     assert project_path("params.yaml") == root / "params.yaml"
-    assert project_path("data/scene") == root / "data" / "scene"
+    assert project_path("data/scene") == root / "data" / "scene"  # built or not: the error then names it
     (tmp_path / "params.yaml").write_text("local")  # a file where the user runs wins
     assert project_path("params.yaml") == Path("params.yaml")
     assert project_path(tmp_path / "elsewhere") == tmp_path / "elsewhere"

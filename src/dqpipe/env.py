@@ -242,12 +242,12 @@ class ReachEnv(gym.Env):
 
 def project_path(path: str | Path) -> Path:
     """``path`` as given if it exists from the working directory, else under the project root (where
-    ``params.yaml`` and ``data/`` live), so the env works from any directory."""
+    ``params.yaml`` and ``data/`` live), so the env works from any directory and a missing file's error
+    names the project's folder."""
     path = Path(path)
     if path.is_absolute() or path.exists():
         return path
-    root = Path(__file__).resolve().parents[2]
-    return root / path if (root / path).exists() else path
+    return Path(__file__).resolve().parents[2] / path
 
 
 def _override(env: EnvParams, overrides: dict) -> EnvParams:
