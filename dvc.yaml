@@ -5,7 +5,6 @@ stages:
     deps:
       - stages/fetch.py
       - src/dqpipe/__init__.py
-      - src/dqpipe/assets/__init__.py
       - src/dqpipe/assets/catalogue.py
       - src/dqpipe/assets/fetch.py
       - src/dqpipe/cli.py
@@ -24,7 +23,6 @@ stages:
     deps:
       - stages/convert.py
       - src/dqpipe/__init__.py
-      - src/dqpipe/assets/__init__.py
       - src/dqpipe/assets/catalogue.py
       - src/dqpipe/assets/mesh.py
       - src/dqpipe/assets/resting.py
@@ -46,7 +44,6 @@ stages:
     deps:
       - stages/scene.py
       - src/dqpipe/__init__.py
-      - src/dqpipe/assets/__init__.py
       - src/dqpipe/assets/catalogue.py
       - src/dqpipe/assets/robot.py
       - src/dqpipe/cli.py
@@ -79,7 +76,6 @@ stages:
     deps:
       - stages/pretrain.py
       - src/dqpipe/__init__.py
-      - src/dqpipe/assets/__init__.py
       - src/dqpipe/assets/catalogue.py
       - src/dqpipe/cli.py
       - src/dqpipe/config.py
@@ -136,7 +132,6 @@ stages:
     deps:
       - stages/finetune.py
       - src/dqpipe/__init__.py
-      - src/dqpipe/assets/__init__.py
       - src/dqpipe/assets/catalogue.py
       - src/dqpipe/cli.py
       - src/dqpipe/config.py
@@ -193,7 +188,6 @@ stages:
     deps:
       - stages/evaluate.py
       - src/dqpipe/__init__.py
-      - src/dqpipe/assets/__init__.py
       - src/dqpipe/assets/catalogue.py
       - src/dqpipe/cli.py
       - src/dqpipe/config.py
@@ -204,7 +198,6 @@ stages:
       - src/dqpipe/evaluate.py
       - src/dqpipe/io.py
       - src/dqpipe/kinematics.py
-      - src/dqpipe/learn/__init__.py
       - src/dqpipe/learn/agent.py
       - src/dqpipe/learn/buffer.py
       - src/dqpipe/learn/encoder.py
@@ -244,7 +237,6 @@ stages:
     deps:
       - stages/report.py
       - src/dqpipe/__init__.py
-      - src/dqpipe/assets/__init__.py
       - src/dqpipe/assets/catalogue.py
       - src/dqpipe/cli.py
       - src/dqpipe/config.py
