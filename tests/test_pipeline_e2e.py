@@ -33,3 +33,8 @@ def test_shortened_pipeline_runs_every_stage_and_a_second_repro_does_nothing(ass
     assert problems(repo) == []
     second = run("dvc", "repro")
     assert second.returncode == 0 and "Running stage" not in second.stdout
+    # Byte-compiling the package (any import under another interpreter does it) is not an input change.
+    assert run(sys.executable, "-m", "compileall", "-q", "src/dqpipe").returncode == 0
+    assert any((repo / "src" / "dqpipe" / "sim").glob("__pycache__/*.pyc"))
+    status = run("dvc", "status")
+    assert status.returncode == 0 and status.stdout.strip() == "Data and pipelines are up to date.", status.stdout
