@@ -298,3 +298,19 @@ def test_report_of_an_agent_that_never_or_always_grasps(tmp_path, grasp):
     for n in (1, 4, 50):
         low, high = wilson_interval(grasp, n)
         assert low <= grasp <= high
+
+
+def test_aggregate_refuses_to_average_two_reward_forms(tmp_path):
+    """dq runs of the eq9 and the progress form must not be averaged into one Table III row."""
+    import yaml as _yaml
+
+    from dqpipe.errors import DqpipeError
+    from dqpipe.report import build_aggregate
+
+    dirs = write_six_runs(tmp_path / "runs")
+    params = _yaml.safe_load((dirs[0] / "params.yaml").read_text())
+    (dirs[0] / "params.yaml").write_text(_yaml.safe_dump({**params, "reward_form": "progress"}))
+    runs = [load_run(d) for d in dirs]
+    with pytest.raises(DqpipeError, match="mix reward forms .*aggregate one form at a time"):
+        build_aggregate(runs, tmp_path / "out")
+    assert main(["aggregate", "--runs", *map(str, dirs), "--reward-form", "eq9", "--out", str(tmp_path / "eq9")]) == 0

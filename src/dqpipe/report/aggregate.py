@@ -52,6 +52,11 @@ def build_aggregate(runs: Sequence[RunMetrics], out_dir: Path, *, smoothing_wind
     """Write the multi-seed report (``report.md``, ``aggregate.json``, figures) atomically to ``out_dir``."""
     if not runs:
         raise DqpipeError("no evaluated runs to aggregate: pass --runs DIR... or --experiments exp.json with metrics/eval.json")
+    forms = sorted({r.reward_form for r in runs})
+    if len(forms) > 1:
+        # Table III averages over the runs of a reward: runs of two forms would be averaged together.
+        raise DqpipeError(f"the runs mix reward forms ({', '.join(forms)}): aggregate one form at a time "
+                          "(--reward-form NAME, or pass only that form's runs)")
     table = aggregate_table_iii(runs, "train")
     held_out = aggregate_table_iii(runs, "held_out")
     curves: dict[str, list[TrainingCurve]] = {}

@@ -137,6 +137,8 @@ class RunMetrics:
     seed: int | None
     eval: dict
     curve: TrainingCurve | None = None
+    reward_form: str = "eq9"
+    """eq9 where the run predates the param (it was the only form)."""
 
 
 def load_run(run_dir: Path) -> RunMetrics:
@@ -150,7 +152,8 @@ def load_run(run_dir: Path) -> RunMetrics:
     if reward is None:
         raise AssetError(f"{run_dir}: neither metrics/eval.json nor params.yaml names the reward: re-run `dvc repro evaluate`")
     return RunMetrics(name=run_dir.name, reward=reward, seed=metrics.get("seed", raw.get("seed")), eval=metrics,
-                      curve=read_training_curve(run_dir / "metrics"))
+                      curve=read_training_curve(run_dir / "metrics"),
+                      reward_form=metrics.get("reward_form", raw.get("reward_form", "eq9")))
 
 
 def _file_data(files: Mapping | None, path: str) -> dict | None:
@@ -190,5 +193,6 @@ def runs_from_exp_show(exp_show: Sequence[Mapping], eval_path: str = "metrics/ev
             continue
         rev = str(entry.get("rev", "?"))
         name = entry.get("name") or (rev[:7] if len(rev) == 40 else rev)
-        runs.append(RunMetrics(name=name, reward=reward, seed=metrics.get("seed", params.get("seed")), eval=metrics))
+        runs.append(RunMetrics(name=name, reward=reward, seed=metrics.get("seed", params.get("seed")), eval=metrics,
+                               reward_form=metrics.get("reward_form", params.get("reward_form", "eq9"))))
     return runs
