@@ -45,13 +45,15 @@ WARMUPS = ("random", "oracle", "policy")
 class ImageSAC(SAC):
     """SB3 ``SAC`` whose ``train`` drives ``SharedEncoderSACPolicy`` (see the module docstring).
 
-    :param augment_pad: DrQ random-shift range in pixels (0: no augmentation). Handed to a
-        ``CompactDictReplayBuffer`` at every ``train`` (also one from ``load_replay_buffer``).
-    :param aux_weight: weight of the policy's aux-head loss (``aux_target``) beside the critic loss.
-    :param warmup: the behaviour policy of the first ``learning_starts`` steps: ``"random"`` (SB3's
-        uniform actions), ``"oracle"`` (the env's ``oracle_action`` plus Gaussian noise of std
-        ``warmup_noise``: demonstrations in the replay buffer) or ``"policy"`` (the current actor,
-        sampled: fine-tuning fills the buffer with its own behaviour before updating).
+    Args:
+        augment_pad: DrQ random-shift range in pixels (0: no augmentation). Handed to a
+            ``CompactDictReplayBuffer`` at every ``train`` (also one from ``load_replay_buffer``).
+        aux_weight: weight of the policy's aux-head loss (``aux_target``) beside the critic loss.
+        warmup: the behaviour policy of the first ``learning_starts`` steps: ``"random"`` (SB3's
+            uniform actions), ``"oracle"`` (the env's ``oracle_action`` plus Gaussian noise of std
+            ``warmup_noise``: demonstrations in the replay buffer) or ``"policy"`` (the current actor,
+            sampled: fine-tuning fills the buffer with its own behaviour before updating).
+
     Other arguments are SB3's ``SAC``'s; ``policy`` defaults to ``SharedEncoderSACPolicy``.
     """
 
@@ -114,8 +116,9 @@ class ImageSAC(SAC):
     ) -> tuple[th.Tensor, th.Tensor]:
         """Features of obs (with gradients into the encoder) and of next_obs (no gradients), each image once.
 
-        :param shift_pad: random-shift the images here first (for buffers that do not augment while
-            sampling; ``CompactDictReplayBuffer`` already returns shifted images).
+        Args:
+            shift_pad: random-shift the images here first (for buffers that do not augment while
+                sampling; ``CompactDictReplayBuffer`` already returns shifted images).
         """
         batch = obs_images.shape[0]
         if shift_pad > 0:
@@ -238,11 +241,12 @@ def make_agent(
     Checks that the replay buffer fits in memory first (``ConfigError`` naming the largest
     ``sac.buffer_size`` that fits), before the env is stepped.
 
-    :param learning_starts, warmup: override ``sac``'s (fine-tuning warms up on its own policy).
-    :param available_bytes: memory the buffer may use, for the guard (default: psutil's available).
-    :param augment_pad: DrQ random-shift range in pixels when ``sac.augment``.
-    :param channels_last, encoder_channels, encoder_strides, encoder_kernel_sizes: the encoder's layout
-        (``dqpipe.learn.encoder``); the defaults are the fastest measured that keep 16×16 positions at 84×84.
+    Args:
+        learning_starts, warmup: override ``sac``'s (fine-tuning warms up on its own policy).
+        available_bytes: memory the buffer may use, for the guard (default: psutil's available).
+        augment_pad: DrQ random-shift range in pixels when ``sac.augment``.
+        channels_last, encoder_channels, encoder_strides, encoder_kernel_sizes: the encoder's layout
+            (``dqpipe.learn.encoder``); the defaults are the fastest measured that keep 16×16 positions at 84×84.
     """
     n_envs = env.num_envs if isinstance(env, VecEnv) else 1
     if n_envs != 1:

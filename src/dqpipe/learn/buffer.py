@@ -77,17 +77,18 @@ class CompactDictReplayBuffer(DictReplayBuffer):
     Pass as ``replay_buffer_class`` to an SB3 off-policy algorithm. Subclasses ``DictReplayBuffer`` only
     so that SB3's ``load_replay_buffer`` type check accepts it; none of its storage is allocated.
 
-    :param buffer_size: observation slots in the ring (≥ 2).
-    :param observation_space: a ``spaces.Dict`` (images stay in their dtype, uint8 for dqpipe).
-    :param action_space: a ``spaces.Box``; actions are stored as float32 in [-1, 1] (SB3 scales them).
-    :param device: torch device of the sampled tensors.
-    :param n_envs: must be 1.
-    :param optimize_memory_usage: must be False (this buffer is always memory-optimised).
-    :param handle_timeout_termination: treat ``TimeLimit.truncated`` episode ends as non-terminal.
-    :param seed: seed of the buffer's own numpy Generator used for sampling indices and shifts (pickled
-        with the buffer, so a resumed run continues the same stream).
-    :param augment_pad: DrQ random-shift range in pixels applied by ``sample`` to image keys (0: none).
-        ``_get_samples`` (explicit indices) never shifts unless given ``shifts``.
+    Args:
+        buffer_size: observation slots in the ring (≥ 2).
+        observation_space: a ``spaces.Dict`` (images stay in their dtype, uint8 for dqpipe).
+        action_space: a ``spaces.Box``; actions are stored as float32 in [-1, 1] (SB3 scales them).
+        device: torch device of the sampled tensors.
+        n_envs: must be 1.
+        optimize_memory_usage: must be False (this buffer is always memory-optimised).
+        handle_timeout_termination: treat ``TimeLimit.truncated`` episode ends as non-terminal.
+        seed: seed of the buffer's own numpy Generator used for sampling indices and shifts (pickled
+            with the buffer, so a resumed run continues the same stream).
+        augment_pad: DrQ random-shift range in pixels applied by ``sample`` to image keys (0: none).
+            ``_get_samples`` (explicit indices) never shifts unless given ``shifts``.
     """
 
     def __init__(
@@ -328,10 +329,12 @@ def check_buffer_fits(
 ) -> int:
     """Refuse a replay buffer that would not fit in memory, before any env step.
 
-    :param available_bytes: memory available to the run in bytes; default psutil's available memory.
-    :param usable_fraction: share of the available memory the buffer may take (the rest is left for
-        the simulator, torch and the OS).
-    :return: the buffer's bytes when it fits.
+    Args:
+        available_bytes: memory available to the run in bytes; default psutil's available memory.
+        usable_fraction: share of the available memory the buffer may take (the rest is left for
+            the simulator, torch and the OS).
+    Returns:
+        the buffer's bytes when it fits.
     :raises ConfigError: naming the largest ``sac.buffer_size`` that fits.
     """
     if available_bytes is None:

@@ -56,13 +56,14 @@ class InputScaledConv2d(nn.Conv2d):
 class ImageEncoder(nn.Module):
     """uint8 (B, C, H, W) images → (B, features_dim) features in (-1, 1).
 
-    :param image_shape: (C, H, W) of one observation's images.
-    :param features_dim: length of the output feature vector.
-    :param channels: filters in every conv layer.
-    :param strides: one stride per conv layer.
-    :param kernel_sizes: one square kernel size per conv layer (same length as ``strides``), or one int
-        for all layers. Default (8, 3, 3) with strides (4, 1, 1): see the module docstring.
-    :param channels_last: keep activations in NHWC memory order (faster oneDNN convolutions on CPU).
+    Args:
+        image_shape: (C, H, W) of one observation's images.
+        features_dim: length of the output feature vector.
+        channels: filters in every conv layer.
+        strides: one stride per conv layer.
+        kernel_sizes: one square kernel size per conv layer (same length as ``strides``), or one int
+            for all layers. Default (8, 3, 3) with strides (4, 1, 1): see the module docstring.
+        channels_last: keep activations in NHWC memory order (faster oneDNN convolutions on CPU).
     """
 
     def __init__(
@@ -107,11 +108,15 @@ class ImageEncoder(nn.Module):
             self.convs.to(memory_format=th.channels_last)
 
     def forward(self, images: th.Tensor, bf16: bool = False) -> th.Tensor:
-        """:param images: (B, C, H, W) uint8 (0..255) or float already in [0, 1]; any memory order,
-            channels_last is the cheap one.
-        :param bf16: run the convolutions and the linear layer under bf16 autocast (weights stay fp32);
-            only ask for it where the device supports bf16 natively.
-        :return: fp32 (B, features_dim).
+        """Encode a batch of images.
+
+        Args:
+            images: (B, C, H, W) uint8 (0..255) or float already in [0, 1]; any memory order,
+                channels_last is the cheap one.
+            bf16: run the convolutions and the linear layer under bf16 autocast (weights stay fp32);
+                only ask for it where the device supports bf16 natively.
+        Returns:
+            fp32 (B, features_dim).
         """
         if images.dtype != th.uint8:
             images = images * 255.0  # the first conv expects 0..255

@@ -123,18 +123,19 @@ class SharedEncoderSACPolicy(BasePolicy):
     Attributes SB3's ``SAC`` relies on: ``actor`` (with ``.optimizer``: actor head only), ``critic``
     (with ``.optimizer``: encoder + Q heads), ``critic_target`` (Q heads, Polyak-averaged).
 
-    :param features_dim: image feature length.
-    :param net_arch: hidden layers of the actor and of each Q MLP.
-    :param encoder_channels, encoder_strides, encoder_kernel_sizes: see ``ImageEncoder``.
-    :param asymmetric: let the critic see the privileged keys (``"target"``) when present.
-    :param bf16: bf16 autocast for the encoder's conv stack and linear layer (fp32 master weights).
-    :param channels_last: NHWC activations in the encoder.
-    :param actor_sees_target: the actor also reads the privileged target, relative to the TCP (the
-        state-based check).
-    :param aux_target: an auxiliary linear head on the image features that regresses the privileged
-        target relative to the TCP (``target_error``); its loss trains the encoder beside the critic's, so the features must
-        locate the object (Pinto et al. 2017's state-predicting bottleneck), and the actor reads its
-        estimate. Only the loss reads the true target: at test time the estimate comes from the images.
+    Args:
+        features_dim: image feature length.
+        net_arch: hidden layers of the actor and of each Q MLP.
+        encoder_channels, encoder_strides, encoder_kernel_sizes: see ``ImageEncoder``.
+        asymmetric: let the critic see the privileged keys (``"target"``) when present.
+        bf16: bf16 autocast for the encoder's conv stack and linear layer (fp32 master weights).
+        channels_last: NHWC activations in the encoder.
+        actor_sees_target: the actor also reads the privileged target, relative to the TCP (the
+            state-based check).
+        aux_target: an auxiliary linear head on the image features that regresses the privileged
+            target relative to the TCP (``target_error``); its loss trains the encoder beside the critic's, so the features must
+            locate the object (Pinto et al. 2017's state-predicting bottleneck), and the actor reads its
+            estimate. Only the loss reads the true target: at test time the estimate comes from the images.
     """
 
     def __init__(
