@@ -1,4 +1,5 @@
-"""Fixed episode lists: reach errors, the manipulation task, and the scripted oracle beside the agent.
+"""Fixed episode lists: the agent beside its baselines (oracle, do nothing, blind) and its camera check; reach
+errors and the manipulation task.
 
 An episode list (``dqpipe.task.episode_list``) is drawn from ``evaluate.episode_seed`` alone,
 so every agent, reward and training seed is measured on the very same (object, position, yaw)

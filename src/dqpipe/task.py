@@ -1,4 +1,5 @@
-"""The reach task: which object, where, the grasp target on it, and when an episode ends.
+"""The reach task: which object, where, the grasp target on it, and the stateful episode (:class:`ReachTask`:
+target, reward, step count, counted events).
 
 Frames: positions in metres and quaternions in PyBullet's (x, y, z, w) order. The spawn
 region and episode specs are in the robot base frame (z up, same orientation as the world);
