@@ -314,3 +314,21 @@ def test_aggregate_refuses_to_average_two_reward_forms(tmp_path):
     with pytest.raises(DqpipeError, match="mix reward forms .*aggregate one form at a time"):
         build_aggregate(runs, tmp_path / "out")
     assert main(["aggregate", "--runs", *map(str, dirs), "--reward-form", "eq9", "--out", str(tmp_path / "eq9")]) == 0
+
+
+def test_run_table_has_one_row_per_run_from_its_metrics(tmp_path):
+    from dqpipe.report import RUN_TABLE_COLUMNS
+
+    dirs = write_six_runs(tmp_path / "runs")[:2]
+    out = tmp_path / "table.csv"
+    assert main(["table", "--runs", *map(str, dirs), "--out", str(out)]) == 0
+    import csv as _csv
+
+    rows = list(_csv.DictReader(out.open()))
+    assert [r["run"] for r in rows] == [d.name for d in dirs]
+    assert list(rows[0]) == list(RUN_TABLE_COLUMNS)
+    assert float(rows[0]["linear_error_m"]) == pytest.approx(LINEAR["dq"][0], abs=1e-4)
+    assert float(rows[0]["blind_linear_error_m"]) == pytest.approx(0.0921, abs=1e-4)
+    assert float(rows[0]["shuffled_images_linear_error_m"]) == pytest.approx(0.1357, abs=1e-4)
+    assert rows[0]["reward_form"] == "eq9" and rows[0]["steps"] == str(201 + 101)
+    assert main(["table", "--runs", str(tmp_path / "nope"), "--out", str(out)]) == 2  # one line, no traceback

@@ -80,8 +80,8 @@ RUN_TABLE_COLUMNS = (
     "run", "reward", "reward_form", "encoder", "seed", "steps",
     "linear_error_m", "angle_error_rad", "success_20mm", "grasp_success",
     "blind_linear_error_m", "blind_angle_error_rad", "do_nothing_linear_error_m", "oracle_linear_error_m",
-    "shuffled_images_linear_error_m", "shuffled_images_angle_error_rad", "best_validation_linear_error_m",
-    "final_validation_linear_error_m", "wall_time_s",
+    "shuffled_images_linear_error_m", "shuffled_images_angle_error_rad", "pretrain_best_validation_linear_error_m",
+    "pretrain_final_validation_linear_error_m", "wall_time_s",
 )
 
 
@@ -99,7 +99,7 @@ def run_table_row(run_dir: Path) -> dict:
     shuffled = ablation.get("shuffled_images")
     return {
         "run": run_dir.name, "reward": raw["reward"], "reward_form": raw.get("reward_form", "eq9"),
-        "encoder": raw["sac"].get("encoder", "critic"), "seed": raw["seed"],
+        "encoder": (raw.get("sac") or {}).get("encoder", "critic"), "seed": raw.get("seed"),
         "steps": sum(int(s["steps"]) for s in summaries),
         "linear_error_m": mean(metrics, "linear_error_m"), "angle_error_rad": mean(metrics, "angle_error_rad"),
         "success_20mm": metrics["reach"]["success_20mm"], "grasp_success": metrics["grasp"]["success_rate"],
@@ -109,8 +109,8 @@ def run_table_row(run_dir: Path) -> dict:
         "oracle_linear_error_m": mean(metrics["oracle"], "linear_error_m"),
         "shuffled_images_linear_error_m": mean(shuffled, "linear_error_m") if shuffled else "",
         "shuffled_images_angle_error_rad": mean(shuffled, "angle_error_rad") if shuffled else "",
-        "best_validation_linear_error_m": float(np.min(validation["linear_error_m"])),
-        "final_validation_linear_error_m": float(validation["linear_error_m"][-1]),
+        "pretrain_best_validation_linear_error_m": float(np.min(validation["linear_error_m"])),
+        "pretrain_final_validation_linear_error_m": float(validation["linear_error_m"][-1]),
         "wall_time_s": round(sum(float(s.get("wall_seconds_this_session", 0.0)) for s in summaries), 1),
     }
 
