@@ -14,6 +14,7 @@ manipulation outcome (``grasp_success`` ...).
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -84,10 +85,10 @@ def recording(policy: Policy, frames: list) -> Policy:
 def with_images_of(policy: Policy, frames: Sequence[np.ndarray]) -> Policy:
     """``policy`` fed, at step t, the images another episode showed at step t (the last where it was
     shorter); every other input untouched."""
-    step = iter(range(1 << 30))
+    steps = itertools.count()
 
     def act(observation, env):
-        t = next(step)
+        t = next(steps)
         return policy({**observation, "images": frames[min(t, len(frames) - 1)]}, env)
 
     return act

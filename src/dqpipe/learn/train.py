@@ -237,12 +237,11 @@ class TrainingRun:
 
     def run(self) -> dict:
         done_steps = self.prepare()
-        state = {"steps": done_steps} if self.resumed else None
         env = self.env
         self.episodes = []
-        self.episode_log = _CsvLog(self.paths.metrics_dir / "episodes.csv", EPISODE_FIELDS, resume=state is not None)
-        self.validation_log = _CsvLog(self.paths.metrics_dir / "validation.csv", self._validation_fields(), resume=state is not None)
-        if state is not None:
+        self.episode_log = _CsvLog(self.paths.metrics_dir / "episodes.csv", EPISODE_FIELDS, resume=self.resumed)
+        self.validation_log = _CsvLog(self.paths.metrics_dir / "validation.csv", self._validation_fields(), resume=self.resumed)
+        if self.resumed:
             self.episode_log.truncate_after(done_steps)
             self.validation_log.truncate_after(done_steps)
         started = time.perf_counter()
@@ -250,7 +249,7 @@ class TrainingRun:
         remaining = self.section.steps - done_steps
         if remaining > 0:
             self.model.learn(
-                total_timesteps=remaining, callback=_TrainingCallback(self), reset_num_timesteps=state is None,
+                total_timesteps=remaining, callback=_TrainingCallback(self), reset_num_timesteps=not self.resumed,
                 progress_bar=self.progress_bar, tb_log_name=self.stage,
             )
         # SB3 collects train_freq steps at a time, so a run may end a few steps past a validation.
