@@ -109,6 +109,8 @@ finetune:
   keep_replay_buffer: false
   eval_every: 5000
   eval_episodes: 50
+  warmup: policy                     # the steps before the first update: policy (the pre-trained agent) | oracle (noisy demonstrations)
+  warmup_steps: 256                  # at least sac.batch_size
 
 evaluate:
   episodes: 50

@@ -24,6 +24,7 @@ finetune:
   steps: 100
   eval_every: 100
   eval_episodes: 2
+  warmup_steps: 32
 evaluate:
   episodes: 4
   blind_episodes: 20

@@ -43,6 +43,8 @@ def test_repository_params_are_valid():
         ("env.action_space", "joints", r"use one of pose, position"),
         ("scene.light_meshes", "yes", r"must be true or false"),
         ("scene.table_size_m", [1.0, 2.0], r"list of 3 values"),
+        ("finetune.warmup", "random", r"use one of policy, oracle"),
+        ("finetune.warmup_steps", 100, r"finetune.warmup_steps=100 is below sac.batch_size=256 .*raise it"),
     ],
 )
 def test_bad_values_are_refused_with_the_fix(path, value, message):

@@ -24,7 +24,8 @@ def tiny_params(small_params):
         env=dataclasses.replace(p.env, max_steps=8),
         sac=dataclasses.replace(p.sac, batch_size=8, buffer_size=300, learning_starts=16, torch_threads=1),
         pretrain=dataclasses.replace(p.pretrain, steps=48, eval_every=24, eval_episodes=2),
-        finetune=dataclasses.replace(p.finetune, steps=24, eval_every=24, eval_episodes=2, keep_replay_buffer=True),
+        finetune=dataclasses.replace(p.finetune, steps=24, eval_every=24, eval_episodes=2, keep_replay_buffer=True,
+                                     warmup_steps=8),
     )
 
 
@@ -143,12 +144,36 @@ def test_finetuning_starts_from_the_pretrained_state_without_a_random_warmup(tin
     finetune.prepare()
     model = finetune.model
     assert model.log_ent_coef.item() == pretrained.log_ent_coef.item() != 0.0
-    assert model.warmup == "policy" and model.learning_starts == tiny_params.sac.batch_size
+    assert model.warmup == "policy" and model.learning_starts == tiny_params.finetune.warmup_steps
     for key, value in pretrained.policy.state_dict().items():
         assert torch.equal(model.policy.state_dict()[key], value), key
     expected = pretrained.critic.optimizer.state_dict()["state"]
     restored = model.critic.optimizer.state_dict()["state"]
     assert expected and all(torch.equal(expected[i]["exp_avg"], restored[i]["exp_avg"]) for i in expected)
+
+
+def test_finetuning_can_warm_up_on_oracle_demonstrations_of_the_new_objects(tiny_params, scene_assets, tmp_path):
+    """``finetune.warmup: oracle``: the first ``warmup_steps`` transitions of fine-tuning are the noisy
+    oracle's, so the buffer starts with demonstrations of the fine-tuning objects."""
+    _, paths = run(tiny_params, "pretrain", tmp_path, scene_assets)
+    init_model, _ = pretrained_inputs(paths.run_dir, keep_replay_buffer=False)
+    params = dataclasses.replace(tiny_params, finetune=dataclasses.replace(tiny_params.finetune, warmup="oracle", warmup_steps=16))
+    finetune = TrainingRun(params, "finetune", RunPaths(tmp_path / "models" / "finetune", tmp_path / "metrics" / "finetune"),
+                           scene_dir=scene_assets.scene_dir, objects_manifest=scene_assets.objects_manifest,
+                           init_model=init_model, progress_bar=False)
+    finetune.prepare()
+    model = finetune.model
+    assert model.warmup == "oracle" and model.learning_starts == 16
+    model.learn(total_timesteps=16)
+    buffer = model.replay_buffer
+    starts = np.flatnonzero(buffer.has_transition)[:16]  # the warm-up's transitions (SB3 may collect a few more)
+    assert len(starts) == 16
+    tcp, target = buffer.observations["tcp"][starts, :2], buffer.observations["target"][starts, :2]
+    towards, moved = target - tcp, buffer.actions[starts].reshape(16, -1)[:, :2]
+    far = np.linalg.norm(towards, axis=1) > 0.02  # the oracle first closes the horizontal error
+    cosine = (towards * moved).sum(axis=1) / (np.linalg.norm(towards, axis=1) * np.linalg.norm(moved, axis=1) + 1e-9)
+    # Uniform random actions would point within 60 degrees of the target in about a third of the steps.
+    assert far.sum() >= 4 and (cosine[far] > 0.5).mean() >= 0.8
 
 
 def test_a_stale_run_is_moved_aside_not_deleted(tiny_params, scene_assets, tmp_path):

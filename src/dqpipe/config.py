@@ -172,6 +172,11 @@ class FinetuneParams:
     keep_replay_buffer: bool
     eval_every: int = dataclasses.field(metadata=_check(_positive))
     eval_episodes: int = dataclasses.field(metadata=_check(_positive))
+    warmup: Literal["policy", "oracle"]
+    """The behaviour of the first ``warmup_steps`` steps, before fine-tuning's first update: the
+    pre-trained policy (sampled), or the noisy oracle (``sac.warmup_noise``): demonstrations of the new
+    objects. Never uniform random actions: fine-tuning continues a trained agent."""
+    warmup_steps: int = dataclasses.field(metadata=_check(_positive))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -289,6 +294,11 @@ def params_from_dict(data: dict) -> Params:
     params = _build(Params, data, "")
     _check_objects(params.objects)
     _check_evaluate(params.evaluate)
+    if params.finetune.warmup_steps < params.sac.batch_size:
+        raise ConfigError(
+            f"finetune.warmup_steps={params.finetune.warmup_steps} is below sac.batch_size={params.sac.batch_size} "
+            "(the first update needs a full batch): raise it"
+        )
     return params
 
 

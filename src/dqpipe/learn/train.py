@@ -208,9 +208,10 @@ class TrainingRun:
         continuing = self.init_model is not None
         self.model = make_agent(
             env, sac, self.params.seed, tensorboard_log=str(self.paths.run_dir / "tb"),
-            # Fine-tuning continues a trained agent: no second random warm-up, only enough of its own
-            # transitions to fill a batch before the first update.
-            learning_starts=sac.batch_size if continuing else None, warmup="policy" if continuing else None,
+            # Fine-tuning continues a trained agent: no second random warm-up, only its own behaviour or
+            # demonstrations of the new objects before the first update.
+            learning_starts=self.params.finetune.warmup_steps if continuing else None,
+            warmup=self.params.finetune.warmup if continuing else None,
         )
         if state is None:
             self._set_aside_stale_run()
