@@ -167,6 +167,34 @@ def test_released_object_falls_with_its_real_mass(make_env):
     assert fallen[2] == pytest.approx(position[2], abs=0.005)
 
 
+def test_a_repeated_object_is_moved_not_reloaded_and_held_again(make_env):
+    """Pre-training resets the same object every episode: it is moved to the new spawn pose (as placed
+    by a fresh load), held static again even after a grasp released it, and knocked over only when free."""
+    env = make_env(reach_object="static")
+    unwrapped = env.unwrapped
+    first = EpisodeSpec("061_foam_brick", (0.05, -0.5), 0.3)
+    second = EpisodeSpec("061_foam_brick", (-0.08, -0.42), -1.2)
+    env.reset(seed=0, options={"episode": first})
+    body = unwrapped.object_body
+    unwrapped.task.release_object()  # as the grasp does
+    position, quat = unwrapped.object_pose()
+    unwrapped.world.set_body_pose(body, *unwrapped.world.pose_base_to_world(position, [np.sin(0.5), 0, 0, np.cos(0.5)]))
+    assert unwrapped.task.knocked_over()  # a free object tilted by 1 rad
+    env.reset(seed=1, options={"episode": second})
+    assert unwrapped.object_body == body and unwrapped.world.is_static(body)
+    assert not unwrapped.task.knocked_over()
+    reused = unwrapped.object_pose()
+    fresh = make_env(reach_object="static").unwrapped
+    fresh.reset(seed=1, options={"episode": second})
+    np.testing.assert_allclose(reused[0], fresh.object_pose()[0], atol=1e-9)
+    np.testing.assert_allclose(np.abs(reused[1] @ fresh.object_pose()[1]), 1.0, atol=1e-9)
+    np.testing.assert_allclose(unwrapped.target_position, fresh.target_position, atol=1e-9)
+    # Another object replaces it.
+    env.reset(seed=2, options={"episode": EpisodeSpec("005_tomato_soup_can", (0.0, -0.5), 0.0)})
+    assert unwrapped.task.loaded_object_id == "005_tomato_soup_can"
+    assert len(unwrapped.world.body_ids()) == len(fresh.world.body_ids())  # the brick is gone
+
+
 def test_random_cartesian_steps_are_small_joint_motions(make_env):
     """With random actions: the TCP ends within 5 mm of the commanded goal in >= 99 % of steps and never
     5 cm away; no commanded joint step exceeds max_joint_step_rad (refused steps hold the arm)."""

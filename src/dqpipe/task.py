@@ -203,6 +203,7 @@ class ReachTask:
         self.table_top_base_z_m = table_top_base_z_m
         self.reference_yaw_rad, self.closing_yaw_offset_rad = reference_yaw_rad, closing_yaw_offset_rad
         self.object_body: int | None = None
+        self.loaded_object_id: str | None = None
         self.episode: EpisodeSpec | None = None
         self.target_position = np.zeros(3)
         self.target_quat_xyzw = np.array([0.0, 0.0, 0.0, 1.0])
@@ -244,6 +245,8 @@ class ReachTask:
 
     def knocked_over(self) -> bool:
         """The object is tilted past ``max_object_tilt_rad`` from rest, or fallen below the table top."""
+        if self.world.is_static(self.object_body):
+            return False  # a held object stays at its upright spawn pose: nothing can move it
         position, quat = self.object_pose()
         info = self.catalogue[self.episode.object_id]
         return bool(tilt_rad(info, quat) > self.cfg.max_object_tilt_rad or position[2] < self.table_top_base_z_m)
@@ -253,11 +256,17 @@ class ReachTask:
         self.world.set_static(self.object_body, False)
 
     def _place_object(self, spec: EpisodeSpec) -> None:
-        if self.object_body is not None:
-            self.world.remove_body(self.object_body)
         info = self.catalogue[spec.object_id]
         position_base = np.array([*spec.position_xy_m, self.table_top_base_z_m + info.com_height_m])
         position_world, quat_world = self.world.pose_base_to_world(position_base, spawn_quat_xyzw(info, spec.yaw_rad))
-        self.object_body = self.world.load_object(info.urdf, position_world, quat_world)
+        if self.object_body is not None and self.loaded_object_id == spec.object_id:
+            # The same object again (every pre-training episode): move it instead of reloading its URDF.
+            self.world.set_static(self.object_body, False)
+            self.world.set_body_pose(self.object_body, position_world, quat_world)
+        else:
+            if self.object_body is not None:
+                self.world.remove_body(self.object_body)
+            self.object_body = self.world.load_object(info.urdf, position_world, quat_world)
+            self.loaded_object_id = spec.object_id
         if self.cfg.reach_object == "static":
             self.world.set_static(self.object_body, True)

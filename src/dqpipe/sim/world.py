@@ -387,6 +387,10 @@ class World:
             p.changeDynamics(body_id, -1, mass=mass, localInertiaDiagonal=inertia, physicsClientId=cid)
             p.resetBaseVelocity(body_id, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], physicsClientId=cid)
 
+    def is_static(self, body_id: int) -> bool:
+        """Whether :meth:`set_static` holds the body in place now."""
+        return body_id in self._dynamics
+
     def disable_collision(self, body_a: int, body_b: int, link_a: int = -1, link_b: int = -1) -> None:
         """Never collide this pair of links (-1: the root link)."""
         p.setCollisionFilterPair(body_a, body_b, link_a, link_b, enableCollision=0, physicsClientId=self.client_id)
