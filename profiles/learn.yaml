@@ -1,6 +1,7 @@
 # The learning configuration (ours, not the paper's): the progress reward form, an encoder that learns to
 # locate the target (aux head, read by the actor), oracle demonstrations as the warm-up, one update per
-# env step and a smaller initial entropy coefficient. Apply after a budget profile: `python -m dqpipe.profile short learn`.
+# env step, a smaller initial entropy coefficient, and fine-tuning that keeps the pre-training replay buffer.
+# Apply after a budget profile: `python -m dqpipe.profile short learn`.
 # Every key here exists in params.yaml.
 reward_form: progress
 sac:
@@ -8,3 +9,5 @@ sac:
   encoder: aux
   warmup: oracle
   initial_ent_coef: 0.1
+finetune:
+  keep_replay_buffer: true           # with a fresh buffer, fine-tuning's first updates overfit a few hundred transitions
