@@ -98,6 +98,7 @@ sac:
   warmup: random                     # the first learning_starts steps: random actions | oracle (noisy demonstrations)
   warmup_noise: 0.1                  # std of the oracle warm-up's action noise (at 0.3 the demos never descend: 97 mm final error)
   initial_ent_coef: 1.0              # SAC's α at the start, then auto-tuned (SB3's default: 1)
+  overlap: false                     # collect the next rollout while this one's updates run (one rollout of policy lag)
 
 pretrain:
   steps: 43500

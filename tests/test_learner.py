@@ -430,3 +430,50 @@ def test_oracle_warmup_fills_the_buffer_with_noisy_demonstrations():
     residual = buffer.actions[starts] - oracle
     saturated = np.abs(oracle) > 0.8  # clipping to [-1, 1] biases the noise there
     assert abs(residual[~saturated].mean()) < 0.03 and 0.07 < residual[~saturated].std() < 0.13
+
+
+# -- overlapped collection and updates ------------------------------------------------------------------
+
+
+def _policy_parameters(module) -> dict[str, th.Tensor]:
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def test_overlapped_updates_are_deterministic_and_lose_no_transition():
+    runs = []
+    for _ in range(2):
+        model = _agent(PointReachEnv(), overlap=True, train_freq=3)
+        model.learn(150)
+        runs.append(model)
+    synchronous = _agent(PointReachEnv(), overlap=False, train_freq=3)
+    synchronous.learn(150)
+    for model in runs:
+        assert model._background is None  # learn() ends synchronized
+        assert model.replay_buffer.has_transition.sum() == 150
+        assert model._n_updates == synchronous._n_updates > 30
+    first, second = (_policy_parameters(m.policy) for m in runs)
+    for key in first:
+        assert th.equal(first[key], second[key]), key
+    np.testing.assert_array_equal(runs[0].replay_buffer.actions, runs[1].replay_buffer.actions)
+
+
+def test_the_overlapped_rollout_acts_with_the_policy_from_before_the_updates():
+    model = _agent(PointReachEnv(), overlap=True)
+    model.learn(60)  # past learning_starts
+    before = _policy_parameters(model.policy)
+    model.train(gradient_steps=3, batch_size=16)  # runs in the background
+    background = model._background
+    assert background is not None
+    model.synchronize()
+    behaviour = _policy_parameters(background.behaviour)
+    after = _policy_parameters(model.policy)
+    assert all(th.equal(before[k], behaviour[k]) for k in before)
+    assert any(not th.equal(before[k], after[k]) for k in before)
+
+
+def test_overlap_differs_from_the_synchronous_run_only_once_updates_start():
+    overlapped, synchronous = (_agent(PointReachEnv(), overlap=flag, train_freq=3) for flag in (True, False))
+    overlapped.learn(120), synchronous.learn(120)
+    actions = overlapped.replay_buffer.actions, synchronous.replay_buffer.actions
+    np.testing.assert_array_equal(actions[0][:40], actions[1][:40])  # the random warm-up
+    assert not np.array_equal(actions[0][46:120], actions[1][46:120])  # one rollout of lag, its own noise

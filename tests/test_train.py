@@ -111,11 +111,14 @@ def _parameters(model) -> dict:
     return {k: v.detach().clone() for k, v in model.policy.state_dict().items()}
 
 
-def test_resumed_run_makes_the_same_next_update_as_the_uninterrupted_one(tiny_params, scene_assets, tmp_path):
-    """Networks, optimizers, the entropy coefficient, the replay buffer and the RNGs all come back."""
+@pytest.mark.parametrize("overlap", [False, True])
+def test_resumed_run_makes_the_same_next_update_as_the_uninterrupted_one(tiny_params, scene_assets, tmp_path, overlap):
+    """Networks, optimizers, the entropy coefficient, the replay buffer and the RNGs all come back (with
+    overlapped updates too: the owed update then runs in the background, as it did in the live run)."""
     from stable_baselines3.common.logger import configure
 
-    params = dataclasses.replace(tiny_params, pretrain=dataclasses.replace(tiny_params.pretrain, steps=24, eval_every=24))
+    params = dataclasses.replace(tiny_params, pretrain=dataclasses.replace(tiny_params.pretrain, steps=24, eval_every=24),
+                                 sac=dataclasses.replace(tiny_params.sac, overlap=overlap))
     paths = RunPaths(tmp_path / "models" / "pretrain", tmp_path / "metrics" / "pretrain")
     live = TrainingRun(params, "pretrain", paths, scene_dir=scene_assets.scene_dir,
                        objects_manifest=scene_assets.objects_manifest, progress_bar=False)
@@ -128,6 +131,8 @@ def test_resumed_run_makes_the_same_next_update_as_the_uninterrupted_one(tiny_pa
     assert resumed.model.pending_updates == 1
     resumed.model.set_logger(configure(None, []))
     resumed.model.apply_pending_updates()
+    resumed.model.synchronize()
+    assert resumed.model.behaviour_generator.get_state().equal(live.model.behaviour_generator.get_state())
     assert resumed.model.log_ent_coef.item() == live.model.log_ent_coef.item() != 0.0  # α restored, not reset to 1
     live_parameters, resumed_parameters = _parameters(live.model), _parameters(resumed.model)
     for key in live_parameters:

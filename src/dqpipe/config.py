@@ -157,6 +157,9 @@ class SacParams:
     warmup_noise: float = dataclasses.field(metadata=_check(_non_negative))
     initial_ent_coef: float = dataclasses.field(metadata=_check(_positive))
     """SAC's entropy coefficient α at the start (then tuned to the target entropy); SB3's default is 1."""
+    overlap: bool
+    """Run a rollout's updates in a background thread while the next rollout is collected (with the
+    policy from before those updates: one rollout of lag). Deterministic, but another run than without."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -11,6 +11,11 @@ are SB3's. Replaced or added:
   batch; with other buffers ``train`` falls back to ``random_shift``.
 - The warm-up behaviour (``warmup``): uniform random actions (SB3's), noisy oracle demonstrations, or the
   current policy (fine-tuning).
+- ``overlap``: the gradient updates of one rollout run in a background thread while the next rollout is
+  collected (PyBullet's C code and torch's kernels on different cores). That rollout acts with a snapshot
+  of the policy from before those updates (one rollout of lag, sampled with its own seeded generator), and
+  its transitions reach the replay buffer after the updates: deterministic, but not the same run as
+  without overlap.
 - ``load_training_state``: networks, optimizers *and* the entropy coefficient (SB3's ``set_parameters``
   leaves α at its initial value), and ``pending_updates`` so that a resumed run makes the same next update
   as an uninterrupted one.
@@ -22,6 +27,8 @@ Load a saved model with ``ImageSAC.load`` (not ``SAC.load``, whose ``train`` doe
 
 from __future__ import annotations
 
+import copy
+import threading
 from collections.abc import Sequence
 from typing import Any
 
@@ -53,6 +60,7 @@ class ImageSAC(SAC):
             uniform actions), ``"oracle"`` (the env's ``oracle_action`` plus Gaussian noise of std
             ``warmup_noise``: demonstrations in the replay buffer) or ``"policy"`` (the current actor,
             sampled: fine-tuning fills the buffer with its own behaviour before updating).
+        overlap: collect the next rollout while this one's updates run (see the module docstring).
 
     Other arguments are SB3's ``SAC``'s; ``policy`` defaults to ``SharedEncoderSACPolicy``.
     """
@@ -68,10 +76,14 @@ class ImageSAC(SAC):
         aux_weight: float = 1.0,
         warmup: str = "random",
         warmup_noise: float = 0.3,
+        overlap: bool = False,
         **kwargs: Any,
     ):
         if warmup not in WARMUPS:
             raise ValueError(f"warmup must be one of {', '.join(WARMUPS)}, got {warmup!r}")
+        self.overlap = overlap
+        self._background: _BackgroundUpdates | None = None
+        self.behaviour_generator = th.Generator().manual_seed(int(kwargs.get("seed") or 0))
         self.aux_weight = aux_weight
         self.warmup, self.warmup_noise = warmup, warmup_noise
         self._warmup_rng = np.random.default_rng(kwargs.get("seed"))
@@ -79,6 +91,9 @@ class ImageSAC(SAC):
         super().__init__(policy, env, *args, **kwargs)  # type: ignore[arg-type]
 
     def _sample_action(self, learning_starts: int, action_noise=None, n_envs: int = 1):
+        if self._background is not None and self.num_timesteps >= learning_starts:
+            actions = self._background.act(self._last_obs)
+            return actions, actions
         if self.num_timesteps >= learning_starts or self.warmup == "random":
             return super()._sample_action(learning_starts, action_noise, n_envs)
         if self.warmup == "oracle":
@@ -99,9 +114,32 @@ class ImageSAC(SAC):
             steps, self.pending_updates = self.pending_updates, 0
             self.train(gradient_steps=steps, batch_size=self.batch_size)
 
-    def collect_rollouts(self, *args, **kwargs):
+    def collect_rollouts(self, env, callback, train_freq, replay_buffer, *args, **kwargs):
         self.apply_pending_updates()
-        return super().collect_rollouts(*args, **kwargs)
+        if self._background is None:
+            return super().collect_rollouts(env, callback, train_freq, replay_buffer, *args, **kwargs)
+        # Updates are running on the buffer: this rollout's transitions wait beside it until they finish.
+        self._background.staged_for = replay_buffer
+        try:
+            return super().collect_rollouts(env, callback, train_freq, self._background, *args, **kwargs)
+        finally:
+            self.synchronize()
+
+    def synchronize(self) -> None:
+        """Wait for background updates (``overlap``), log them, and store the transitions collected
+        meanwhile. Called before anything reads the model or the buffer: validation, checkpoints, the end."""
+        background, self._background = self._background, None
+        if background is not None:
+            self._record_update_stats(background.finish())
+
+    def learn(self, *args, **kwargs):
+        try:
+            return super().learn(*args, **kwargs)
+        finally:
+            self.synchronize()
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_background", "behaviour_generator"]
 
     def load_training_state(self, path: str) -> None:
         """Load everything ``save`` wrote that shapes the next update: the networks, the optimizers and
@@ -149,12 +187,19 @@ class ImageSAC(SAC):
         return (ent_coef * log_prob.reshape(-1, 1) - min_q_pi).mean(), log_prob.reshape(-1, 1)
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
-        self.policy.set_training_mode(True)
         optimizers = [self.actor.optimizer, self.critic.optimizer]
         if self.ent_coef_optimizer is not None:
             optimizers += [self.ent_coef_optimizer]
         self._update_learning_rate(optimizers)
+        if self.overlap:
+            self.synchronize()  # one batch of updates at a time
+            self._background = _BackgroundUpdates(self, gradient_steps, batch_size)
+        else:
+            self._record_update_stats(self._gradient_steps(gradient_steps, batch_size))
 
+    def _gradient_steps(self, gradient_steps: int, batch_size: int) -> dict[str, list[float]]:
+        """``gradient_steps`` SAC updates from the replay buffer; returns the losses (logged by the caller)."""
+        self.policy.set_training_mode(True)
         shift_pad = self._buffer_shift_pad()
         ent_coef_losses, ent_coefs, actor_losses, critic_losses, aux_losses = [], [], [], [], []
         for gradient_step in range(gradient_steps):
@@ -209,14 +254,62 @@ class ImageSAC(SAC):
                 polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
 
         self._n_updates += gradient_steps
+        return {"ent_coef": ent_coefs, "actor_loss": actor_losses, "critic_loss": critic_losses,
+                "ent_coef_loss": ent_coef_losses, "aux_loss": aux_losses}
+
+    def _record_update_stats(self, stats: dict[str, list[float]]) -> None:
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        self.logger.record("train/ent_coef", np.mean(ent_coefs))
-        self.logger.record("train/actor_loss", np.mean(actor_losses))
-        self.logger.record("train/critic_loss", np.mean(critic_losses))
-        if ent_coef_losses:
-            self.logger.record("train/ent_coef_loss", np.mean(ent_coef_losses))
-        if aux_losses:
-            self.logger.record("train/aux_loss", np.mean(aux_losses))
+        for name, values in stats.items():
+            if values:
+                self.logger.record(f"train/{name}", np.mean(values))
+
+
+class _BackgroundUpdates:
+    """One batch of ``ImageSAC`` updates in a thread, the behaviour snapshot the overlapped rollout acts
+    with, and that rollout's transitions (``add``, as a replay buffer), stored once the updates end."""
+
+    def __init__(self, model: ImageSAC, gradient_steps: int, batch_size: int):
+        self.model, self.staged_for, self.rows = model, None, []
+        if getattr(model, "_behaviour_policy", None) is None:
+            model._behaviour_policy = copy.deepcopy(model.policy)  # once; refreshed below every time
+        self.behaviour = model._behaviour_policy
+        self.behaviour.load_state_dict(model.policy.state_dict())
+        self.behaviour.set_training_mode(False)
+        self.stats: dict[str, list[float]] = {}
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, args=(gradient_steps, batch_size), daemon=True)
+        self.thread.start()
+
+    def _run(self, gradient_steps: int, batch_size: int) -> None:
+        try:
+            self.stats = self.model._gradient_steps(gradient_steps, batch_size)
+        except BaseException as error:  # re-raised in the collecting thread by finish()
+            self.error = error
+
+    def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        """Sampled actions of the snapshot policy (SAC's squashed Gaussian), noise from the model's
+        ``behaviour_generator`` (the update thread draws from torch's global generator meanwhile)."""
+        policy = self.behaviour
+        obs, _ = policy.obs_to_tensor(observation)
+        with th.no_grad():
+            features = policy.encode(obs[IMAGES_KEY])
+            mean, log_std = policy.actor._params(policy.actor_input(features, obs))
+            noise = th.randn(mean.shape, generator=self.model.behaviour_generator).to(mean.device)
+            actions = th.tanh(mean + log_std.exp() * noise)
+        return np.clip(actions.cpu().numpy(), -1.0, 1.0).astype(np.float32)
+
+    def add(self, *transition) -> None:
+        self.rows.append(transition)
+
+    def finish(self) -> dict[str, list[float]]:
+        self.thread.join()
+        if self.staged_for is not None:
+            for transition in self.rows:
+                self.staged_for.add(*transition)
+        self.rows = []
+        if self.error is not None:
+            raise self.error
+        return self.stats
 
 
 def make_agent(
@@ -284,6 +377,7 @@ def make_agent(
         aux_weight=sac.aux_weight,
         warmup=sac.warmup if warmup is None else warmup,
         warmup_noise=sac.warmup_noise,
+        overlap=sac.overlap,
         tensorboard_log=tensorboard_log,
         verbose=verbose,
         seed=seed,

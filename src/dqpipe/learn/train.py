@@ -144,6 +144,7 @@ class _TrainingCallback(BaseCallback):
         # a resume makes the owed update first, so it continues exactly where the run stopped.
         if getattr(self, "validation_due", False):
             self.validation_due = False
+            self.model.synchronize()  # overlapped updates finish, their rollout's transitions are stored
             pending = self.num_timesteps > self.model.learning_starts
             self.run.validate_and_checkpoint(self.num_timesteps, update_pending=pending)
 
@@ -223,7 +224,10 @@ class TrainingRun:
             self.model.load_training_state(str(checkpoint / "model.zip"))
             self.model.load_replay_buffer(str(checkpoint / "replay_buffer.pkl"))
             if (checkpoint / "rng.pt").exists():
-                torch.set_rng_state(torch.load(checkpoint / "rng.pt")["torch"])
+                rng = torch.load(checkpoint / "rng.pt")
+                torch.set_rng_state(rng["torch"])
+                if "behaviour" in rng:
+                    self.model.behaviour_generator.set_state(rng["behaviour"])
             self.model.num_timesteps = done_steps
             self.model.pending_updates = sac.gradient_steps if state.get("update_pending") else 0
             self.model._episode_num = self.episode_count = int(state["episodes"])
@@ -311,7 +315,8 @@ class TrainingRun:
         (checkpoint / "state.json").unlink(missing_ok=True)
         self.model.save(str(checkpoint / "model.zip"))
         self.model.save_replay_buffer(str(checkpoint / "replay_buffer.pkl"))
-        torch.save({"torch": torch.get_rng_state()}, checkpoint / "rng.pt")
+        torch.save({"torch": torch.get_rng_state(), "behaviour": self.model.behaviour_generator.get_state()},
+                   checkpoint / "rng.pt")
         write_json_atomic(checkpoint / "state.json", {
             "fingerprint": self.fingerprint, "steps": step, "episodes": self.episode_count, "best": self.best,
             "update_pending": update_pending,
