@@ -39,10 +39,9 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from dqpipe.config import load_params  # noqa: E402
-from dqpipe.env import ReachEnv  # noqa: E402
 from dqpipe.evaluate import agent_policy, run_episodes  # noqa: E402
 from dqpipe.learn.agent import make_agent  # noqa: E402
-from dqpipe.learn.train import needs_target  # noqa: E402
+from dqpipe.learn.train import make_env, training_env  # noqa: E402
 from dqpipe.profile import apply_profile  # noqa: E402
 from dqpipe.sim.robot import Robot  # noqa: E402
 from dqpipe.sim.world import World  # noqa: E402
@@ -112,11 +111,7 @@ def main() -> None:
     torch.set_num_threads(sac.torch_threads)
     object_ids = (params.objects.pretrain,)
 
-    def make_env() -> ReachEnv:
-        return ReachEnv(reward=params.reward, object_ids=object_ids, params=params, scene_dir=args.scene_dir,
-                        objects_manifest=args.objects_manifest, privileged=needs_target(sac))
-
-    env = make_env()
+    env = make_env(params, object_ids, args.scene_dir, args.objects_manifest)
     rng = np.random.default_rng(args.seed)
     env.reset(seed=args.seed)
     info = env.catalogue[params.objects.pretrain]
@@ -140,7 +135,8 @@ def main() -> None:
 
     # (b): fill the buffer past learning_starts and warm the update up (untimed), then time the loop itself.
     learning_starts = max(sac.batch_size, 2 * sac.train_freq)
-    model = make_agent(env, sac, args.seed, learning_starts=learning_starts)
+    learner_env = training_env(params, object_ids, args.scene_dir, args.objects_manifest)
+    model = make_agent(learner_env, sac, args.seed, learning_starts=learning_starts)
     model.learn(total_timesteps=learning_starts + args.warmup_steps)
     updates_before = model._n_updates
     start = time.perf_counter()
@@ -153,7 +149,8 @@ def main() -> None:
     env_s = statistics.median(env_before + env_after)
 
     # (c): one validation round on the validation env and list, as TrainingRun.validate does.
-    validation_env = make_env()
+    learner_env.close()
+    validation_env = make_env(params, object_ids, args.scene_dir, args.objects_manifest)
     specs = episode_list(params.evaluate.episode_seed + 1, args.validation_episodes, object_ids,
                          params.scene.spawn_center_xy_m, params.scene.spawn_half_extent_m)
     start = time.perf_counter()

@@ -1,5 +1,6 @@
 """Tiny real training runs (SB3 SAC on the real reach env): outputs, reload, resume, repeatability."""
 
+import csv
 import dataclasses
 import json
 import subprocess
@@ -64,6 +65,24 @@ def test_seeded_runs_are_repeatable(tiny_params, scene_assets, tmp_path):
     assert a == b
     episodes = lambda root: (root / "metrics" / "pretrain" / "episodes.csv").read_text()  # noqa: E731
     assert episodes(tmp_path / "a") == episodes(tmp_path / "b")
+
+
+def test_overlapped_run_steps_its_env_in_a_subprocess_and_logs_every_episode(tiny_params, scene_assets, tmp_path):
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    params = dataclasses.replace(tiny_params, sac=dataclasses.replace(tiny_params.sac, overlap=True),
+                                 pretrain=dataclasses.replace(tiny_params.pretrain, steps=48, eval_every=24))
+    paths = RunPaths(tmp_path / "models" / "pretrain", tmp_path / "metrics" / "pretrain")
+    training = TrainingRun(params, "pretrain", paths, scene_dir=scene_assets.scene_dir,
+                           objects_manifest=scene_assets.objects_manifest, progress_bar=False)
+    training.prepare()
+    assert isinstance(training.env, SubprocVecEnv)
+    training.env.close()
+    summary, paths = run(params, "pretrain", tmp_path, scene_assets)
+    assert summary["steps"] >= 48
+    with (paths.metrics_dir / "episodes.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert len(rows) == 48 // 8 and all(row["return"] not in ("", "None") and int(row["length"]) == 8 for row in rows)
 
 
 def test_oversized_buffer_is_refused_before_any_step(tiny_params, scene_assets, tmp_path):

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import hashlib
 import json
 import shutil
@@ -36,6 +37,8 @@ from pathlib import Path
 
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import SubprocVecEnv
 
 from dqpipe.config import Params
 from dqpipe.env import ReachEnv
@@ -165,10 +168,7 @@ class TrainingRun:
         self.last_validated: int | None = None
 
     def _make_env(self) -> ReachEnv:
-        return ReachEnv(
-            reward=self.params.reward, object_ids=self.object_ids, params=self.params,
-            scene_dir=self.scene_dir, objects_manifest=self.objects_manifest, privileged=needs_target(self.params.sac),
-        )
+        return make_env(self.params, self.object_ids, self.scene_dir, self.objects_manifest)
 
     def _set_aside_stale_run(self) -> None:
         """Move a previous run's outputs to ``<run_dir>.stale/`` (one generation kept) instead of deleting
@@ -198,7 +198,7 @@ class TrainingRun:
         torch.set_num_threads(self.params.sac.torch_threads)
         sac = self.params.sac
         state = self._resumable_state()
-        self.env = env = self._make_env()
+        self.env = env = training_env(self.params, self.object_ids, self.scene_dir, self.objects_manifest)
         self.validation_env = self._make_env()
         self.validation_specs = episode_list(
             self.params.evaluate.episode_seed + 1, self.section.eval_episodes, self.object_ids,
@@ -327,6 +327,26 @@ class TrainingRun:
         print(f"{self.stage}: step {step}/{self.section.steps} ({rate:.1f} steps/s, ETA {eta / 60:.0f} min): "
               f"validation success_pose {result['success_pose']:.2f}, "
               f"final error {result['linear_error_m'] * 1000:.1f} mm / {result['angle_error_rad']:.3f} rad", flush=True)
+
+
+def make_env(params: Params, object_ids, scene_dir: Path, objects_manifest: Path) -> ReachEnv:
+    """The reach env a training stage steps (privileged where the learner needs the true target)."""
+    return ReachEnv(reward=params.reward, object_ids=object_ids, params=params, scene_dir=scene_dir,
+                    objects_manifest=objects_manifest, privileged=needs_target(params.sac))
+
+
+def _monitored_env(params: Params, object_ids, scene_dir: Path, objects_manifest: Path) -> Monitor:
+    return Monitor(make_env(params, object_ids, scene_dir, objects_manifest))
+
+
+def training_env(params: Params, object_ids, scene_dir: Path, objects_manifest: Path):
+    """The env the learner collects from: in this process, or with ``sac.overlap`` in a subprocess of its
+    own, so that PyBullet steps on one core while the updates run on the other (a thread would share
+    Python's GIL with PyBullet's C calls and gain little)."""
+    if not params.sac.overlap:
+        return make_env(params, object_ids, scene_dir, objects_manifest)
+    factory = functools.partial(_monitored_env, params, tuple(object_ids), Path(scene_dir), Path(objects_manifest))
+    return SubprocVecEnv([factory], start_method="forkserver")
 
 
 def needs_target(sac) -> bool:
