@@ -2,7 +2,7 @@
 
 In one process, on the scene the ``scene`` stage built, with the params of ``--params`` (plus ``--set``):
 
-- (a) ``env``: the training env (privileged as in training) stepped with uniform random actions;
+- (a) ``env``: the training env (privileged as in training) stepped with uniform random actions, resets included;
 - (d) ``minimal_scene``: the same bodies (table, robot, object) in a bare PyBullet world, only the
   ``env.physics_substeps`` physics steps and the three camera renders per step: the floor of an env step;
   (a) and (d) are timed in alternating blocks, so load from other processes hits both alike;
@@ -146,7 +146,8 @@ def main() -> None:
 
     env_after, minimal_after = interleaved(args.env_steps // 2)
     minimal_s += minimal_after
-    env_s = statistics.median(env_before + env_after)
+    # Means, as (b) is a mean: an episode's reset lands in one step and belongs to the cost of stepping.
+    env_s = statistics.mean(env_before + env_after)
 
     # (c): one validation round on the validation env and list, as TrainingRun.validate does.
     learner_env.close()
@@ -167,7 +168,7 @@ def main() -> None:
                                params.pretrain.eval_episodes)
     finetune_s = stage_seconds(params.finetune.steps, params.finetune.warmup_steps, params.finetune.eval_every,
                                params.finetune.eval_episodes)
-    minimal_median = statistics.median(minimal_s)
+    minimal_mean = statistics.mean(minimal_s)
     ms = lambda seconds: round(1000 * seconds, 2)  # noqa: E731
     report = {
         "benchmark": "training",
@@ -175,13 +176,14 @@ def main() -> None:
                    "torch_threads": sac.torch_threads, "encoder": sac.encoder, "resolution": params.scene.camera_resolution,
                    "physics_substeps": params.env.physics_substeps, "assignments": args.assignments},
         "env_step_ms": ms(env_s),
-        "minimal_scene_step_ms": ms(minimal_median),
+        "env_step_median_ms": ms(statistics.median(env_before + env_after)),
+        "minimal_scene_step_ms": ms(minimal_mean),
         "training_step_ms": ms(training_s),
         "updates_timed": updates,
         "validation_episode_s": round(per_episode_s, 3),
         "validation_round_s": round(per_episode_s * params.pretrain.eval_episodes, 1),
         "training_over_env": round(training_s / env_s, 3),
-        "env_over_minimal": round(env_s / minimal_median, 3),
+        "env_over_minimal": round(env_s / minimal_mean, 3),
         "projected_full_run_min": {
             "pretrain": round(pretrain_s / 60, 1), "finetune": round(finetune_s / 60, 1),
             "total": round((pretrain_s + finetune_s) / 60, 1),
@@ -191,7 +193,7 @@ def main() -> None:
                         "training": args.train_steps, "validation_episodes": len(specs)},
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__,
                     "load_average_1min": round(os.getloadavg()[0], 2)},
-        "note": "medians per env step (training: mean over the timed loop, updates included); "
+        "note": "mean ms per env step (env: resets included; training: collection, updates and resets); "
                 "projection = warm-up steps at env speed + the rest at training speed + validation rounds",
     }
     env.close(), validation_env.close(), minimal.close()
