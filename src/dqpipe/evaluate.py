@@ -22,7 +22,7 @@ import numpy as np
 from dqpipe.config import SUCCESS_RADIUS_M
 from dqpipe.manipulation import grasp_and_carry_home
 from dqpipe.stats import success_key, summarize, summarize_per_object, summarize_reach  # noqa: F401 (re-exported)
-from dqpipe.task import EpisodeSpec
+from dqpipe.task import EpisodeSpec, episode_list
 
 Policy = Callable[[dict, object], np.ndarray]
 
@@ -144,6 +144,12 @@ def run_episodes(env, policy: Policy, specs: Sequence[EpisodeSpec], **kwargs) ->
     return rows
 
 
+def evaluation_episodes(params, object_ids) -> list[EpisodeSpec]:
+    """The fixed evaluation list of ``object_ids`` (``evaluate.episode_seed``): the same for every agent."""
+    return episode_list(params.evaluate.episode_seed, params.evaluate.episodes, object_ids,
+                        params.scene.spawn_center_xy_m, params.scene.spawn_half_extent_m)
+
+
 def evaluate_agent(params, model_path, *, scene_dir, objects_manifest) -> tuple[dict, dict, list[dict]]:
     """The evaluate stage: the agent, its baselines and its camera check on the fixed episode lists.
 
@@ -164,7 +170,6 @@ def evaluate_agent(params, model_path, *, scene_dir, objects_manifest) -> tuple[
     from dqpipe.env import ReachEnv
     from dqpipe.errors import AssetError
     from dqpipe.learn.agent import ImageSAC
-    from dqpipe.task import episode_list
 
     model_path = Path(model_path)
     if not model_path.exists():
@@ -200,8 +205,7 @@ def evaluate_agent(params, model_path, *, scene_dir, objects_manifest) -> tuple[
     splits = [("train", params.objects.train)] + ([("held_out", params.objects.held_out)] if params.objects.held_out else [])
     for split, object_ids in splits:
         image_env, state_env = make_env(object_ids, "images"), make_env(object_ids, "state")
-        specs = episode_list(params.evaluate.episode_seed, params.evaluate.episodes, object_ids,
-                             scene.spawn_center_xy_m, scene.spawn_half_extent_m)
+        specs = evaluation_episodes(params, object_ids)
         results: dict[str, list[dict]] = {}
         frames: list[list[np.ndarray]] = [[] for _ in specs]
         agent = agent_policy(model)

@@ -212,6 +212,17 @@ class CameraRig:
         """As :meth:`render_all`, float32 in [0, 1] (for previews)."""
         return np.concatenate([self.render_float(name) for name in CAMERA_NAMES])
 
+    def render_rgb(self, name: str, resolution: int | None = None) -> np.ndarray:
+        """One camera in colour, uint8 (H, W, 3), at ``resolution`` (default the rig's): the same view and
+        field of view as the observation, for videos and previews (the agent never sees colour)."""
+        size = int(resolution or self.resolution)
+        _, _, rgba, _, _ = p.getCameraImage(
+            size, size, viewMatrix=self.view_matrix(name), projectionMatrix=self.projection_matrix, shadow=0,
+            lightDirection=self.light_direction, renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK,
+            physicsClientId=self.world.client_id,
+        )
+        return np.asarray(rgba, dtype=np.uint8).reshape(size, size, 4)[..., :3].copy()
+
     def depth_m(self, name: str) -> np.ndarray:
         """Metric depth (H, W) along the optical axis, metres, clipped to the depth range."""
         return self._render_raw(name)[1]
