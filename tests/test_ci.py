@@ -38,3 +38,12 @@ def test_ci_treats_no_tests_as_failure():
     ci = (ROOT / ".ci" / "run").read_text()
     assert "set -euo pipefail" in ci
     assert 'if [ "$status" -ne 0 ]' in ci  # any non-zero pytest status, 5 included, fails CI
+
+
+def test_ci_shares_the_shortened_experiments_between_two_clones():
+    """The multi-machine path (dvc exp push / pull through a Git and a DVC remote) runs in CI, for real."""
+    ci = (ROOT / ".ci" / "run").read_text()
+    assert ci.index("bash .ci/shortened-pipeline") < ci.index("bash .ci/exp-sharing")
+    sharing = (ROOT / ".ci" / "exp-sharing").read_text()
+    for command in ("dvc exp push", "dvc exp pull", "git clone", "python -m dqpipe.report aggregate", "diff "):
+        assert command in sharing
