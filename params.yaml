@@ -77,6 +77,7 @@ reward_params:
   progress_scale: 30.0               # k of the progress form
   improvement_tolerance: 1.0e-4      # Eq. 9: θ (rad) and d must shrink by more than this to count
   contact_penalty: 1.0               # progress form: cost of a step touching the table (Eq. 9 has none)
+  error_cost: 0.0                    # progress form: cost per step of the remaining weighted error E (see rewards.py)
 
 sac:
   learning_rate: 0.0003

@@ -9,9 +9,9 @@ from dqpipe.errors import ConfigError
 from dqpipe.rewards import PoseError, dq_error, error_function, euler_error, magnitude, reward, reward_function, weighted_error
 
 PARAMS = RewardParams(eta=3.0, lambda_r=1 / np.pi, lambda_d=3.5, progress_scale=30.0, improvement_tolerance=1e-4,
-                      contact_penalty=1.0)
+                      contact_penalty=1.0, error_cost=0.0)
 EXACT = RewardParams(eta=3.0, lambda_r=1 / np.pi, lambda_d=3.5, progress_scale=30.0, improvement_tolerance=0.0,
-                     contact_penalty=1.0)
+                     contact_penalty=1.0, error_cost=0.0)
 DOWN = Rotation.from_euler("xyz", [np.pi, 0, 0]).as_quat()  # tool pointing down
 TARGET = (np.array([0.1, -0.5, 0.1]), DOWN)
 
@@ -114,6 +114,21 @@ def test_a_table_contact_costs_in_the_progress_form_only():
     free = reward(closer, here, PARAMS, form="progress")
     assert reward(closer, here, PARAMS, form="progress", table_contact=True) == pytest.approx(free - PARAMS.contact_penalty)
     assert reward(closer, here, PARAMS, table_contact=True) == reward(closer, here, PARAMS)  # Eq. 9 as printed
+
+
+def test_error_cost_charges_the_remaining_error_every_step():
+    """With ``error_cost`` w the progress form also costs w·E(t): standing still far away is no longer free,
+    and being at the target is worth more than hovering near it (the weak (1 − γ)·k·E preference)."""
+    import dataclasses
+
+    costly = dataclasses.replace(PARAMS, error_cost=2.0)
+    far, near, at = PoseError(0.5, 0.1), PoseError(0.05, 0.01), PoseError(0.0, 0.0)
+    assert reward(far, far, costly, form="progress") == pytest.approx(-2.0 * weighted_error(far, PARAMS))
+    assert reward(at, at, costly, form="progress") == 0.0
+    assert reward(near, near, costly, form="progress") < 0.0
+    step = reward(near, far, costly, form="progress")
+    assert step == pytest.approx(reward(near, far, PARAMS, form="progress") - 2.0 * weighted_error(near, PARAMS))
+    assert reward(near, far, costly) == reward(near, far, PARAMS)  # Eq. 9 has no such term
 
 
 def test_eq9_punishes_standing_still_near_the_target_hardest():

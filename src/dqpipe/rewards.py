@@ -28,6 +28,13 @@ Forms (what is paid from the errors E(t) = λr·θ_t + λd·d_t of this step and
   unpredictable; pre-training runs without it drifted into such contacts (and away from the target).
   Eq. 9 as printed has no contact term, so ``eq9`` ignores contacts.
 
+  Optionally − w·E(t) (``error_cost``, default 0): a cost of the error that remains after the step.
+  Why: with discount γ, r = Φ(s') − Φ(s) (Φ = −k·E) equals the shaping term γΦ(s') − Φ(s), which changes
+  no policy's ranking, plus −(1 − γ)·k·E(s'). So the only thing that makes a SAC agent prefer *being at*
+  the target over hovering near it is a per-step cost of (1 − γ)·k·E: 0.3·E at γ = 0.99 and k = 30,
+  worth 0.01 per step for 1 cm, below the entropy term's noise. ``error_cost`` adds w to that weight;
+  a lower ``sac.gamma`` raises it too (and shortens the horizon the critic must learn).
+
 Poses are given in one common frame (the robot base frame in the env): positions in metres,
 quaternions in PyBullet's (x, y, z, w) order. These are pure functions; the task keeps the
 previous errors.
@@ -116,11 +123,12 @@ def eq9(error: PoseError, previous: PoseError, params: RewardParams, *, rotation
 
 def progress(error: PoseError, previous: PoseError, params: RewardParams, *, rotation_controlled: bool = True,
              table_contact: bool = False) -> float:
-    """k·(E(t−1) − E(t)) − c·table_contact: positive for a step that reduced the weighted error, 0 for
-    standing still, ``contact_penalty`` less when the robot touched the table."""
+    """k·(E(t−1) − E(t)) − w·E(t) − c·table_contact: positive for a step that reduced the weighted error, 0
+    for standing still (less w·E, ``error_cost``), ``contact_penalty`` less when the robot touched the table."""
     del rotation_controlled  # a held orientation simply contributes no change
-    gain = params.progress_scale * (weighted_error(previous, params) - weighted_error(error, params))
-    return gain - params.contact_penalty * float(table_contact)
+    remaining = weighted_error(error, params)
+    gain = params.progress_scale * (weighted_error(previous, params) - remaining)
+    return gain - params.error_cost * remaining - params.contact_penalty * float(table_contact)
 
 
 REWARD_FORM_FUNCTIONS: dict[str, Callable[..., float]] = {"eq9": eq9, "progress": progress}
