@@ -25,7 +25,8 @@ VALIDATION_COLUMNS = ("step,mean_return,linear_error_m,angle_error_rad,euler_err
                       "success_10mm,success_20mm,success_50mm,success_pose")
 PARAMS = {"seed": 1, "reward": "dq", "objects": {"pretrain": TRAIN_OBJECTS[1], "train": list(TRAIN_OBJECTS),
                                                  "held_out": list(HELD_OUT)},
-          "env": {"max_steps": 10}, "evaluate": {"episodes": 4, "episode_seed": 20240501}}
+          "env": {"max_steps": 10}, "evaluate": {"episodes": 4, "episode_seed": 20240501},
+          "sac": {"gamma": 0.99, "encoder": "critic"}, "finetune": {"keep_replay_buffer": False}}
 
 
 def interval(mean, half, n, std=0.1):
@@ -331,4 +332,6 @@ def test_run_table_has_one_row_per_run_from_its_metrics(tmp_path):
     assert float(rows[0]["blind_linear_error_m"]) == pytest.approx(0.0921, abs=1e-4)
     assert float(rows[0]["shuffled_images_linear_error_m"]) == pytest.approx(0.1357, abs=1e-4)
     assert rows[0]["reward_form"] == "eq9" and rows[0]["steps"] == str(201 + 101)
+    assert rows[0]["pretrain_object"] and rows[0]["finetune_keeps_buffer"] in ("True", "False")
+    assert float(rows[0]["gamma"]) == pytest.approx(0.99) and float(rows[0]["error_cost"]) == 0.0
     assert main(["table", "--runs", str(tmp_path / "nope"), "--out", str(out)]) == 2  # one line, no traceback

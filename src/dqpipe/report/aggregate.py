@@ -78,6 +78,7 @@ def build_aggregate(runs: Sequence[RunMetrics], out_dir: Path, *, smoothing_wind
 
 RUN_TABLE_COLUMNS = (
     "run", "reward", "reward_form", "encoder", "seed", "steps",
+    "pretrain_object", "finetune_keeps_buffer", "gamma", "error_cost",
     "linear_error_m", "angle_error_rad", "success_20mm", "grasp_success",
     "blind_linear_error_m", "blind_angle_error_rad", "do_nothing_linear_error_m", "oracle_linear_error_m",
     "shuffled_images_linear_error_m", "shuffled_images_angle_error_rad", "pretrain_best_validation_linear_error_m",
@@ -101,6 +102,10 @@ def run_table_row(run_dir: Path) -> dict:
         "run": run_dir.name, "reward": raw["reward"], "reward_form": raw.get("reward_form", "eq9"),
         "encoder": (raw.get("sac") or {}).get("encoder", "critic"), "seed": raw.get("seed"),
         "steps": sum(int(s["steps"]) for s in summaries),
+        # The knobs the learning configurations differ in (defaults: before the param existed).
+        "pretrain_object": raw["objects"]["pretrain"],
+        "finetune_keeps_buffer": bool(raw["finetune"].get("keep_replay_buffer", False)),
+        "gamma": float(raw["sac"]["gamma"]), "error_cost": float((raw.get("reward_params") or {}).get("error_cost", 0.0)),
         "linear_error_m": mean(metrics, "linear_error_m"), "angle_error_rad": mean(metrics, "angle_error_rad"),
         "success_20mm": metrics["reach"]["success_20mm"], "grasp_success": metrics["grasp"]["success_rate"],
         "blind_linear_error_m": mean(baselines["blind"], "linear_error_m") if "blind" in baselines else "",
