@@ -477,3 +477,16 @@ def test_overlap_differs_from_the_synchronous_run_only_once_updates_start():
     actions = overlapped.replay_buffer.actions, synchronous.replay_buffer.actions
     np.testing.assert_array_equal(actions[0][:40], actions[1][:40])  # the random warm-up
     assert not np.array_equal(actions[0][46:120], actions[1][46:120])  # one rollout of lag, its own noise
+
+
+def test_a_saved_overlapped_model_holds_no_copy_of_its_behaviour_snapshot(tmp_path):
+    import zipfile
+
+    model = _agent(PointReachEnv(), overlap=True, train_freq=3)
+    model.learn(60)
+    assert model._behaviour_policy is not None
+    model.save(tmp_path / "model.zip")
+    with zipfile.ZipFile(tmp_path / "model.zip") as archive:
+        data = archive.read("data").decode()
+    assert "_behaviour_policy" not in data and "_background" not in data
+    ImageSAC.load(tmp_path / "model.zip", device="cpu")

@@ -83,6 +83,7 @@ class ImageSAC(SAC):
             raise ValueError(f"warmup must be one of {', '.join(WARMUPS)}, got {warmup!r}")
         self.overlap = overlap
         self._background: _BackgroundUpdates | None = None
+        self._behaviour_policy: SharedEncoderSACPolicy | None = None  # the overlapped rollout's snapshot
         self.behaviour_generator = th.Generator().manual_seed(int(kwargs.get("seed") or 0))
         self.aux_weight = aux_weight
         self.warmup, self.warmup_noise = warmup, warmup_noise
@@ -139,7 +140,7 @@ class ImageSAC(SAC):
             self.synchronize()
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_background", "behaviour_generator"]
+        return [*super()._excluded_save_params(), "_background", "_behaviour_policy", "behaviour_generator"]
 
     def load_training_state(self, path: str) -> None:
         """Load everything ``save`` wrote that shapes the next update: the networks, the optimizers and
@@ -270,7 +271,7 @@ class _BackgroundUpdates:
 
     def __init__(self, model: ImageSAC, gradient_steps: int, batch_size: int):
         self.model, self.staged_for, self.rows = model, None, []
-        if getattr(model, "_behaviour_policy", None) is None:
+        if model._behaviour_policy is None:
             model._behaviour_policy = copy.deepcopy(model.policy)  # once; refreshed below every time
         self.behaviour = model._behaviour_policy
         self.behaviour.load_state_dict(model.policy.state_dict())
