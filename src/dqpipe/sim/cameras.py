@@ -216,11 +216,7 @@ class CameraRig:
         """One camera in colour, uint8 (H, W, 3), at ``resolution`` (default the rig's): the same view and
         field of view as the observation, for videos and previews (the agent never sees colour)."""
         size = int(resolution or self.resolution)
-        _, _, rgba, _, _ = p.getCameraImage(
-            size, size, viewMatrix=self.view_matrix(name), projectionMatrix=self.projection_matrix, shadow=0,
-            lightDirection=self.light_direction, renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK,
-            physicsClientId=self.world.client_id,
-        )
+        rgba, _ = self._camera_image(name, size)
         return np.asarray(rgba, dtype=np.uint8).reshape(size, size, 4)[..., :3].copy()
 
     def depth_m(self, name: str) -> np.ndarray:
@@ -230,6 +226,15 @@ class CameraRig:
     def _render_raw(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """Grey luma float32 (H, W) in 0-255 and metric depth float32 (H, W) in metres."""
         size = self.resolution
+        rgba, zbuffer = self._camera_image(name, size)
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(size, size, 4)[..., :3]
+        grey = rgb.astype(np.float32) @ BT601_LUMA
+        depth_m = linearise_depth(np.asarray(zbuffer, dtype=np.float32).reshape(size, size), self.depth_near_m, self.depth_far_m)
+        return grey, depth_m
+
+
+    def _camera_image(self, name: str, size: int):
+        """PyBullet's (rgba, z-buffer) of one camera at ``size`` × ``size`` pixels (TinyRenderer, no shadows)."""
         _, _, rgba, zbuffer, _ = p.getCameraImage(
             size,
             size,
@@ -241,10 +246,7 @@ class CameraRig:
             flags=p.ER_NO_SEGMENTATION_MASK,
             physicsClientId=self.world.client_id,
         )
-        rgb = np.asarray(rgba, dtype=np.uint8).reshape(size, size, 4)[..., :3]
-        grey = rgb.astype(np.float32) @ BT601_LUMA
-        depth_m = linearise_depth(np.asarray(zbuffer, dtype=np.float32).reshape(size, size), self.depth_near_m, self.depth_far_m)
-        return grey, depth_m
+        return rgba, zbuffer
 
 
 def linearise_depth(zbuffer: np.ndarray, near_m: float, far_m: float) -> np.ndarray:
