@@ -127,9 +127,9 @@ class RewardParams:
     improvement_tolerance: float = dataclasses.field(metadata=_check(_non_negative))
     """Eq. 9 counts θ (rad) or d (length unit) as shrunk only by more than this."""
     contact_penalty: float = dataclasses.field(metadata=_check(_non_negative))
+    """The progress form's cost of a step in which the robot touches the table."""
     error_cost: float = dataclasses.field(metadata=_check(_non_negative))
     """Progress form: cost per step of the weighted error E left after the step (0: pure progress)."""
-    """The progress form's cost of a step in which the robot touches the table."""
 
 
 @dataclasses.dataclass(frozen=True)

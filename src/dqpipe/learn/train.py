@@ -167,9 +167,6 @@ class TrainingRun:
         self.best: dict | None = None
         self.last_validated: int | None = None
 
-    def _make_env(self) -> ReachEnv:
-        return make_env(self.params, self.object_ids, self.scene_dir, self.objects_manifest)
-
     def _set_aside_stale_run(self) -> None:
         """Move a previous run's outputs to ``<run_dir>.stale/`` (one generation kept) instead of deleting
         them: one mistyped ``-S`` must not cost hours of training."""
@@ -199,7 +196,7 @@ class TrainingRun:
         sac = self.params.sac
         state = self._resumable_state()
         self.env = env = training_env(self.params, self.object_ids, self.scene_dir, self.objects_manifest)
-        self.validation_env = self._make_env()
+        self.validation_env = make_env(self.params, self.object_ids, self.scene_dir, self.objects_manifest)
         self.validation_specs = episode_list(
             self.params.evaluate.episode_seed + 1, self.section.eval_episodes, self.object_ids,
             self.params.scene.spawn_center_xy_m, self.params.scene.spawn_half_extent_m,
