@@ -14,7 +14,7 @@ The grasp target of an object (documented per object in ``data/ycb/objects.json`
   - orientation: the TCP's approach axis (+z of the TCP frame) points straight down into the
     object, and the gripper's yaw puts its closing direction across the object's principal
     horizontal axis (the long side of a box, the handle side of a mug...);
-  - symmetric objects: a footprint with n-fold symmetry has n equivalent yaws (2π/n apart; any
+  - symmetric objects: a footprint with n-fold symmetry (n = 1, 2 or 4) has n equivalent yaws (2π/n apart; any
     yaw for a round footprint): the target takes the one nearest the TCP's yaw at reset, so the
     agent is never asked to turn further than the object requires.
 """

@@ -188,10 +188,11 @@ def drop_test(
 class Footprint:
     """The object's shadow on the table in its resting pose (object at yaw 0), world-axis-aligned.
 
-    principal_yaw_rad: angle about +z from world x to the footprint's long axis, in (-pi/2, pi/2].
-    symmetry: 'continuous' (near-circular), 2 (unchanged by a half turn), or 1.
-    iou_half_turn / iou_min_turns: overlap of the footprint with itself turned by 180° / by the worst of
-    30°, 45°, 60°, 90° (about its area centroid): the evidence for ``symmetry``.
+    principal_yaw_rad: angle about +z from world x to the footprint's long axis, in (-pi/2, pi/2]; for a
+      four-fold footprint (a square), the direction of one of its sides, in (-pi/4, pi/4].
+    symmetry: 'continuous' (near-circular), 4 (unchanged by a quarter turn), 2 (by a half turn), or 1.
+    iou_half_turn / iou_quarter_turn / iou_min_turns: overlap of the footprint with itself turned by 180° /
+    90° / the worst of 30°, 45°, 60°, 90° (about its area centroid): the evidence for ``symmetry``.
     """
 
     principal_yaw_rad: float
@@ -199,6 +200,7 @@ class Footprint:
     extent_major_m: float
     extent_minor_m: float
     iou_half_turn: float
+    iou_quarter_turn: float
     iou_min_turns: float
 
 
@@ -231,16 +233,6 @@ def footprint(points_rest: np.ndarray, cells: int = 96, continuous_iou: float = 
     grid = _occupancy(base, half, cells)
     area_xy = (np.argwhere(grid) + 0.5) / cells * (2 * half) - half
 
-    cov = np.cov(area_xy.T)
-    evals, evecs = np.linalg.eigh(cov)
-    major = evecs[:, np.argmax(evals)]
-    yaw = math.atan2(major[1], major[0])
-    if yaw <= -math.pi / 2:
-        yaw += math.pi
-    elif yaw > math.pi / 2:
-        yaw -= math.pi
-    along = area_xy @ major
-    across = area_xy @ np.array([-major[1], major[0]])
     cell = 2 * half / cells
 
     def iou(angle):
@@ -248,16 +240,36 @@ def footprint(points_rest: np.ndarray, cells: int = 96, continuous_iou: float = 
         turned = _occupancy(base @ np.array([[c, s], [-s, c]]), half, cells)
         return float((grid & turned).sum() / max(1, (grid | turned).sum()))
 
-    iou_half = iou(math.pi)
+    iou_half, iou_quarter = iou(math.pi), iou(math.pi / 2)
     iou_min = min(iou(math.radians(a)) for a in (30, 45, 60, 90))
     if iou_min >= continuous_iou:
         symmetry: str | int = "continuous"
+    elif iou_quarter >= half_turn_iou and iou_half >= half_turn_iou:
+        symmetry = 4
     elif iou_half >= half_turn_iou:
         symmetry = 2
     else:
         symmetry = 1
+
+    if symmetry == 4:
+        # A square's covariance is isotropic, so its eigenvectors point anywhere (a diagonal, say): take
+        # the side direction instead, the yaw whose bounding box is smallest.
+        yaws = np.radians(np.arange(-45.0, 45.0, 0.5))
+        areas = [np.ptp(area_xy @ [math.cos(a), math.sin(a)]) * np.ptp(area_xy @ [-math.sin(a), math.cos(a)]) for a in yaws]
+        yaw = float(yaws[int(np.argmin(areas))])
+        major = np.array([math.cos(yaw), math.sin(yaw)])
+    else:
+        evals, evecs = np.linalg.eigh(np.cov(area_xy.T))
+        major = evecs[:, np.argmax(evals)]
+        yaw = math.atan2(major[1], major[0])
+        if yaw <= -math.pi / 2:
+            yaw += math.pi
+        elif yaw > math.pi / 2:
+            yaw -= math.pi
+    along = area_xy @ major
+    across = area_xy @ np.array([-major[1], major[0]])
     return Footprint(
-        yaw, symmetry, float(np.ptp(along) + cell), float(np.ptp(across) + cell), iou_half, iou_min
+        yaw, symmetry, float(np.ptp(along) + cell), float(np.ptp(across) + cell), iou_half, iou_quarter, iou_min
     )
 
 
