@@ -66,5 +66,5 @@ def scene_assets(asset_mirror, base_params, tmp_path_factory):
 def small_params(base_params):
     """The repository params with small images, for fast env tests."""
     scene = dataclasses.replace(base_params.scene, camera_resolution=32)
-    objects = dataclasses.replace(base_params.objects, pretrain=SCENE_OBJECTS[0], train=SCENE_OBJECTS, held_out=())
+    objects = dataclasses.replace(base_params.objects, pretrain=SCENE_OBJECTS[:1], train=SCENE_OBJECTS, held_out=())
     return dataclasses.replace(base_params, scene=scene, objects=objects)

@@ -8,6 +8,7 @@ import yaml
 
 from dqpipe.config import load_params, params_from_dict
 from dqpipe.errors import ConfigError
+from dqpipe.learn.train import stage_settings
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = yaml.safe_load((ROOT / "params.yaml").read_text())
@@ -26,8 +27,16 @@ def with_change(path: str, value):
 def test_repository_params_are_valid():
     params = load_params(ROOT / "params.yaml")
     assert params.reward in ("dq", "euler")
-    assert params.objects.pretrain in params.objects.train
+    assert set(params.objects.pretrain) <= set(params.objects.train)
     assert len(params.objects.train) >= 10
+
+
+def test_pretrain_objects_are_one_id_or_a_list():
+    train = tuple(BASE["objects"]["train"])
+    assert params_from_dict(with_change("objects.pretrain", "025_mug")).objects.pretrain == ("025_mug",)
+    every = params_from_dict(with_change("objects.pretrain", list(train)))
+    assert every.objects.pretrain == train
+    assert stage_settings(every, "pretrain")[0] == train
 
 
 @pytest.mark.parametrize(
@@ -39,7 +48,9 @@ def test_repository_params_are_valid():
         ("seed", -1, r"seed=-1 must be >= 0"),
         ("pretrain.steps", -5, r"pretrain.steps=-5 must be > 0"),
         ("objects.train", ["002_master_chef_can", "999_nope"], r"unknown YCB object id '999_nope'.*valid ids are 002_master_chef_can"),
-        ("objects.pretrain", "019_pitcher_base", r"must also be in objects.train"),
+        ("objects.pretrain", "019_pitcher_base", r"must name objects that are also in objects.train"),
+        ("objects.pretrain", ["002_master_chef_can", "019_pitcher_base"], r"must name objects that are also in objects.train"),
+        ("objects.pretrain", [], r"must name objects that are also in objects.train"),
         ("env.action_space", "joints", r"use one of pose, position"),
         ("scene.light_meshes", "yes", r"must be true or false"),
         ("scene.table_size_m", [1.0, 2.0], r"list of 3 values"),

@@ -36,7 +36,7 @@ def tiny_model(small_params, scene_assets, tmp_path_factory):
 def test_evaluation_writes_every_documented_key(tiny_model, scene_assets, tmp_path):
     params, model = tiny_model
     # The held-out split uses one of the scene's objects under another role.
-    params = dataclasses.replace(params, objects=dataclasses.replace(params.objects, train=("061_foam_brick",), pretrain="061_foam_brick", held_out=("005_tomato_soup_can",)))
+    params = dataclasses.replace(params, objects=dataclasses.replace(params.objects, train=("061_foam_brick",), pretrain=("061_foam_brick",), held_out=("005_tomato_soup_can",)))
     metrics, per_object, rows = evaluate_agent(params, model, scene_dir=scene_assets.scene_dir, objects_manifest=scene_assets.objects_manifest)
     assert metrics["episodes"] == 4
     # Regression: top-level copies of the params' names made `dvc exp show` rename the param columns

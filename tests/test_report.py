@@ -332,6 +332,18 @@ def test_run_table_has_one_row_per_run_from_its_metrics(tmp_path):
     assert float(rows[0]["blind_linear_error_m"]) == pytest.approx(0.0921, abs=1e-4)
     assert float(rows[0]["shuffled_images_linear_error_m"]) == pytest.approx(0.1357, abs=1e-4)
     assert rows[0]["reward_form"] == "eq9" and rows[0]["steps"] == str(201 + 101)
-    assert rows[0]["pretrain_object"] and rows[0]["finetune_keeps_buffer"] in ("True", "False")
+    assert rows[0]["pretrain_object"] == TRAIN_OBJECTS[1] and rows[0]["finetune_keeps_buffer"] in ("True", "False")
     assert float(rows[0]["gamma"]) == pytest.approx(0.99) and float(rows[0]["error_cost"]) == 0.0
     assert main(["table", "--runs", str(tmp_path / "nope"), "--out", str(out)]) == 2  # one line, no traceback
+
+
+@pytest.mark.parametrize("pretrain, train, cell", [
+    ("025_mug", ["025_mug", "061_foam_brick"], "025_mug"),                       # a params.yaml before lists
+    (["025_mug"], ["025_mug", "061_foam_brick"], "025_mug"),
+    (["025_mug", "011_banana"], ["025_mug", "011_banana", "061_foam_brick"], "025_mug+011_banana"),
+    (["061_foam_brick", "025_mug"], ["025_mug", "061_foam_brick"], "all train"),
+])
+def test_run_table_names_the_pretraining_objects(pretrain, train, cell):
+    from dqpipe.report.aggregate import _pretrain_objects
+
+    assert _pretrain_objects({"pretrain": pretrain, "train": train}) == cell

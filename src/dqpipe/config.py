@@ -55,15 +55,16 @@ class AssetsParams:
 
 @dataclasses.dataclass(frozen=True)
 class ObjectsParams:
-    """YCB object ids: the pre-training object, the fine-tuning subset, the held-out set."""
+    """YCB object ids: the pre-training object(s), the fine-tuning subset, the held-out set."""
 
-    pretrain: str
+    pretrain: tuple[str, ...] = dataclasses.field(metadata={"one_or_list": True})
+    """One id (the paper's curriculum: one object, then the subset) or a list of ids; each also in ``train``."""
     train: tuple[str, ...]
     held_out: tuple[str, ...] = ()
 
     def all_ids(self) -> tuple[str, ...]:
         """Every id any stage needs, in a stable order without repeats."""
-        return tuple(dict.fromkeys((self.pretrain, *self.train, *self.held_out)))
+        return tuple(dict.fromkeys((*self.pretrain, *self.train, *self.held_out)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -278,7 +279,10 @@ def _build(cls: type, data: Any, where: str) -> Any:
             if not has_default:
                 raise ConfigError(f"missing parameter {key} ({_type_name(hints[name])}): add it to params.yaml")
             continue
-        value = _coerce(data[name], hints[name], key)
+        raw = data[name]
+        if field.metadata.get("one_or_list") and not isinstance(raw, (list, tuple)):
+            raw = [raw]  # a single value stands for a list of one
+        value = _coerce(raw, hints[name], key)
         check = field.metadata.get("check")
         if check is not None:
             problems = [check(v) for v in (value if isinstance(value, tuple) else (value,))]
@@ -324,9 +328,11 @@ def _check_objects(objects: ObjectsParams) -> None:
     from dqpipe.assets.catalogue import validate_object_ids
 
     validate_object_ids(objects.all_ids(), where="objects")
-    if objects.pretrain not in objects.train:
+    outside = [object_id for object_id in objects.pretrain if object_id not in objects.train]
+    if not objects.pretrain or outside:
         raise ConfigError(
-            f"objects.pretrain={objects.pretrain!r} must also be in objects.train (the curriculum fine-tunes on a superset)"
+            f"objects.pretrain={list(objects.pretrain)!r} must name objects that are also in objects.train "
+            "(the curriculum fine-tunes on a superset)"
         )
     overlap = sorted(set(objects.train) & set(objects.held_out))
     if overlap:

@@ -134,7 +134,7 @@ def build_scene(
                         f"{object_id} does not rest on the table (moved {check['moved_m'] * 1000:.1f} mm, tilted {check['tilt_rad']:.3f} rad): "
                         "re-run `dvc repro convert --force` with a longer convert.drop_seconds"
                     )
-            observation, _ = env.reset(options={"episode": EpisodeSpec(params.objects.pretrain, tuple(params.scene.spawn_center_xy_m), 0.0)})
+            observation, _ = env.reset(options={"episode": EpisodeSpec(params.objects.pretrain[0], tuple(params.scene.spawn_center_xy_m), 0.0)})
             images = observation["images"]
             resolution = params.scene.camera_resolution
             if images.shape != (6, resolution, resolution) or images.dtype != np.uint8:

@@ -67,7 +67,7 @@ class RunPaths:
 def stage_settings(params: Params, stage: str):
     """(object ids, the stage's params section) of ``pretrain`` or ``finetune``."""
     if stage == "pretrain":
-        return (params.objects.pretrain,), params.pretrain
+        return params.objects.pretrain, params.pretrain
     if stage == "finetune":
         return params.objects.train, params.finetune
     raise ValueError(f"unknown stage {stage!r}: use one of {', '.join(STAGES)}")

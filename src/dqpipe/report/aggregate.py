@@ -86,6 +86,15 @@ RUN_TABLE_COLUMNS = (
 )
 
 
+def _pretrain_objects(objects: Mapping) -> str:
+    """``objects.pretrain`` of a run's params.yaml in one cell: the id, ``+``-joined ids, or ``all train``."""
+    pretrain = objects["pretrain"]
+    ids = [pretrain] if isinstance(pretrain, str) else list(pretrain)
+    if len(ids) > 1 and sorted(ids) == sorted(objects.get("train", [])):
+        return "all train"
+    return "+".join(ids)
+
+
 def run_table_row(run_dir: Path) -> dict:
     """One row of a results table from a run folder (``metrics/`` and ``params.yaml`` of a real run)."""
     run_dir = Path(run_dir)
@@ -103,7 +112,7 @@ def run_table_row(run_dir: Path) -> dict:
         "encoder": (raw.get("sac") or {}).get("encoder", "critic"), "seed": raw.get("seed"),
         "steps": sum(int(s["steps"]) for s in summaries),
         # The knobs the learning configurations differ in (defaults: before the param existed).
-        "pretrain_object": raw["objects"]["pretrain"],
+        "pretrain_object": _pretrain_objects(raw["objects"]),
         "finetune_keeps_buffer": bool(raw["finetune"].get("keep_replay_buffer", False)),
         "gamma": float(raw["sac"]["gamma"]), "error_cost": float((raw.get("reward_params") or {}).get("error_cost", 0.0)),
         "linear_error_m": mean(metrics, "linear_error_m"), "angle_error_rad": mean(metrics, "angle_error_rad"),
