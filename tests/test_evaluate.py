@@ -38,7 +38,7 @@ def test_evaluation_writes_every_documented_key(tiny_model, scene_assets, tmp_pa
     # The held-out split uses one of the scene's objects under another role.
     params = dataclasses.replace(params, objects=dataclasses.replace(params.objects, train=("061_foam_brick",), pretrain=("061_foam_brick",), held_out=("005_tomato_soup_can",)))
     metrics, per_object, rows = evaluate_agent(params, model, scene_dir=scene_assets.scene_dir, objects_manifest=scene_assets.objects_manifest)
-    assert metrics["episodes"] == 4
+    assert metrics["episodes"] == 4 and metrics["wall_seconds"] > 0  # the run table's wall time includes it
     # Regression: top-level copies of the params' names made `dvc exp show` rename the param columns
     # (params.yaml:reward), so `--keep '^reward$'` hid them.
     top_level_params = set(dataclasses.asdict(params))

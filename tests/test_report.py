@@ -56,7 +56,7 @@ def write_run(root: Path, *, reward="dq", seed=1, linear=0.2468, angle=0.5791, g
     for stage in ("pretrain", "finetune"):
         (metrics / stage).mkdir(parents=True, exist_ok=True)
     ev = {"episodes": 4, "episode_seed": 20240501, "reward": reward, "seed": seed, "model": "models/finetune/best_model.zip",
-          **section(linear, angle, grasp, TRAIN_OBJECTS)}
+          **section(linear, angle, grasp, TRAIN_OBJECTS), "wall_seconds": 12.5}
     ev["oracle"] = section(0.0123, 0.0045, 0.75, TRAIN_OBJECTS)
     if baselines:  # the evaluate stage's do-nothing and blind policies and the camera check
         ev["baselines"] = {"do_nothing": section(0.3041, 0.8213, 0.0, TRAIN_OBJECTS),
@@ -85,7 +85,8 @@ def write_run(root: Path, *, reward="dq", seed=1, linear=0.2468, angle=0.5791, g
         best = {"step": steps, "mean_return": -5.0 + steps / 100, "linear_error_m": 0.3 - steps / 2000,
                 "angle_error_rad": 0.6 - steps / 1000, "euler_error_rad": 0.6, "success_10mm": 0.0,
                 "success_20mm": 0.0, "success_50mm": 0.0, "success_pose": 0.0}
-        (metrics / stage / "summary.json").write_text(json.dumps({"best": best, "steps": steps + 1, "stage": stage}))
+        (metrics / stage / "summary.json").write_text(json.dumps({"best": best, "steps": steps + 1, "stage": stage,
+                                                                  "wall_seconds": 100.0, "wall_seconds_this_session": 40.0}))
     (root / "params.yaml").write_text(yaml.safe_dump({**PARAMS, "reward": reward, "seed": seed}))
     return root
 
@@ -334,6 +335,7 @@ def test_run_table_has_one_row_per_run_from_its_metrics(tmp_path):
     assert rows[0]["reward_form"] == "eq9" and rows[0]["steps"] == str(201 + 101)
     assert rows[0]["pretrain_object"] == TRAIN_OBJECTS[1] and rows[0]["finetune_keeps_buffer"] in ("True", "False")
     assert float(rows[0]["gamma"]) == pytest.approx(0.99) and float(rows[0]["error_cost"]) == 0.0
+    assert float(rows[0]["wall_time_s"]) == 2 * 100.0 + 12.5  # both stages' every session, and evaluation
     assert main(["table", "--runs", str(tmp_path / "nope"), "--out", str(out)]) == 2  # one line, no traceback
 
 

@@ -115,13 +115,16 @@ TrainingRun(params, "pretrain", RunPaths(Path({str(tmp_path / 'run')!r}), Path({
     process.kill()
     process.wait()
     assert state.exists(), "no checkpoint was written before the kill"
-    killed_at = json.loads(state.read_text())["steps"]
-    assert killed_at < 240
+    killed_state = json.loads(state.read_text())
+    killed_at = killed_state["steps"]
+    assert killed_at < 240 and killed_state["wall_seconds"] > 0
     finished = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
     assert finished.returncode == 0, finished.stderr[-2000:]
     assert f"resuming from the checkpoint at step {killed_at}" in finished.stdout
     summary = json.loads((tmp_path / "metrics" / "summary.json").read_text())
     assert summary["steps"] >= 240 and summary["resumed_from_step"] == killed_at
+    # The run's wall time counts the killed session's up to its checkpoint, not only the resumed one's.
+    assert summary["wall_seconds"] == pytest.approx(killed_state["wall_seconds"] + summary["wall_seconds_this_session"], abs=0.2)
     steps = [int(line.split(",")[0]) for line in (tmp_path / "metrics" / "validation.csv").read_text().splitlines()[1:]]
     assert steps == sorted(set(steps)) and steps[-1] >= 240  # no duplicate validations after the resume
 

@@ -15,6 +15,7 @@ manipulation outcome (``grasp_success`` ...).
 from __future__ import annotations
 
 import itertools
+import time
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -174,6 +175,7 @@ def evaluate_agent(params, model_path, *, scene_dir, objects_manifest) -> tuple[
     model_path = Path(model_path)
     if not model_path.exists():
         raise AssetError(f"{model_path} not found: run `dvc repro finetune` first")
+    started = time.perf_counter()
     model = ImageSAC.load(model_path, device="cpu" if params.sac.device == "auto" else params.sac.device)
     privileged = "target" in model.observation_space.spaces
     settings = {
@@ -234,4 +236,5 @@ def evaluate_agent(params, model_path, *, scene_dir, objects_manifest) -> tuple[
             metrics.update(section)
         else:
             metrics["held_out"] = section
+    metrics["wall_seconds"] = round(time.perf_counter() - started, 1)  # the run table's wall time includes it
     return metrics, per_object, rows

@@ -166,6 +166,7 @@ class TrainingRun:
         self.episode_count = 0
         self.best: dict | None = None
         self.last_validated: int | None = None
+        self.wall_seconds_before = 0.0  # training wall time of earlier sessions, up to the checkpoint resumed
 
     def _set_aside_stale_run(self) -> None:
         """Move a previous run's outputs to ``<run_dir>.stale/`` (one generation kept) instead of deleting
@@ -229,6 +230,7 @@ class TrainingRun:
             self.model.pending_updates = sac.gradient_steps if state.get("update_pending") else 0
             self.model._episode_num = self.episode_count = int(state["episodes"])
             self.best = state.get("best")
+            self.wall_seconds_before = float(state.get("wall_seconds", 0.0))
             print(f"{self.stage}: resuming from the checkpoint at step {done_steps} of {self.section.steps}")
         elif fine_tuning:
             self.model.load_training_state(str(self.init_model))
@@ -262,12 +264,19 @@ class TrainingRun:
         summary = {
             "stage": self.stage, "steps": int(self.model.num_timesteps), "episodes": self.episode_count,
             "wall_seconds_this_session": round(time.perf_counter() - started, 1),
+            # Every session's time up to its last checkpoint (work a kill threw away is not counted).
+            "wall_seconds": round(self._wall_seconds(), 1),
             "resumed_from_step": done_steps, "best": self.best, "fingerprint": self.fingerprint,
         }
         write_json_atomic(self.paths.metrics_dir / "summary.json", summary)
         env.close()
         self.validation_env.close()
         return summary
+
+    def _wall_seconds(self) -> float:
+        """Training wall time so far, earlier sessions' (up to the checkpoint resumed) included, seconds."""
+        started = getattr(self, "_clock", (time.perf_counter(), 0))[0]
+        return self.wall_seconds_before + time.perf_counter() - started
 
     def _validation_fields(self) -> list[str]:
         thresholds = [f"success_{round(t * 1000)}mm" for t in self.params.evaluate.success_thresholds_m]
@@ -317,6 +326,7 @@ class TrainingRun:
         write_json_atomic(checkpoint / "state.json", {
             "fingerprint": self.fingerprint, "steps": step, "episodes": self.episode_count, "best": self.best,
             "update_pending": update_pending,
+            "wall_seconds": self._wall_seconds(),
         })
         started, first_step = getattr(self, "_clock", (time.perf_counter(), step))
         rate = (step - first_step) / max(time.perf_counter() - started, 1e-9)
