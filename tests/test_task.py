@@ -1,5 +1,7 @@
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from dqpipe.task import (
@@ -46,6 +48,16 @@ def test_symmetric_yaw_choice():
     assert nearest_equivalent_yaw(0.1, CONTINUOUS, 2.0) == 2.0
     assert nearest_equivalent_yaw(0.1, 2, 3.0) == pytest.approx(0.1 + np.pi)
     assert nearest_equivalent_yaw(0.1, 1, 3.0) == pytest.approx(0.1)
+    assert nearest_equivalent_yaw(0.1, 4, 1.5) == pytest.approx(0.1 + np.pi / 2)  # a square: a quarter turn
+
+
+@given(st.floats(-np.pi, np.pi), st.floats(-np.pi, np.pi), st.sampled_from([1, 2, 4]))
+def test_the_chosen_yaw_is_equivalent_and_never_further_than_the_symmetry_requires(yaw, reference, symmetry):
+    chosen = nearest_equivalent_yaw(yaw, symmetry, reference)
+    step = 2 * np.pi / symmetry
+    turns = (chosen - yaw) / step
+    assert turns == pytest.approx(round(turns), abs=1e-9)
+    assert abs(chosen - reference) <= step / 2 + 1e-9
 
 
 def test_tilt_is_measured_from_the_resting_orientation():
