@@ -387,16 +387,24 @@ def test_seeded_cpu_runs_give_identical_weights():
 
 def test_aux_head_learns_to_locate_the_target_and_feeds_the_actor():
     """The images of PointReachEnv encode the target's x: the aux loss reaches the encoder, and trained with
-    it the estimate of the target-minus-TCP error is far better than without it (weight 0)."""
-    losses = {}
+    it the estimate of the target-minus-TCP error is far better than without it (weight 0). The head estimates
+    the target and the TCP is subtracted, so the x of target − TCP is predictable although the images hold only
+    the target's x."""
+    losses, x_residual = {}, {}
     for weight in (0.0, 1.0):
         env = PointReachEnv()
         model = _agent(env, encoder="aux", aux_weight=weight, learning_starts=40)
         model.learn(400)
         data = model.replay_buffer.sample(128)
         with th.no_grad():
-            losses[weight] = model.policy.aux_loss(model.policy.encode(data.observations["images"]), data.observations).item()
-    assert losses[1.0] < 0.8 * losses[0.0]  # only the target x is in the images: the rest is not predictable
+            obs = data.observations
+            losses[weight] = model.policy.aux_loss(model.policy.encode(obs["images"]), obs).item()
+            estimate = model.policy.aux_estimate(model.policy.encode(obs["images"]), obs)[:, 0]
+            truth = model.policy.target_error(obs)[:, 0]
+            x_residual[weight] = (th.mean((estimate - truth) ** 2) / th.var(truth)).item()
+    assert losses[1.0] < 0.8 * losses[0.0]  # only x is in the images: the target's other coordinates are not
+    # From the image features alone the TCP's x (half of target − TCP's variance) could not be predicted.
+    assert x_residual[1.0] < 0.25, x_residual
     policy = model.policy
     assert policy.aux_head is not None and policy.aux_head.out_features == 7
     assert policy.actor.latent_pi[0].in_features == policy.features_dim + 7 + 7  # features, tcp, the estimate
@@ -405,7 +413,8 @@ def test_aux_head_learns_to_locate_the_target_and_feeds_the_actor():
     assert all(p.grad is not None for p in policy.encoder.parameters())
     obs = {k: th.as_tensor(v[None]) for k, v in env.reset(seed=1)[0].items()}
     features = policy.encode(obs["images"])
-    th.testing.assert_close(policy.actor_input(features, obs)[:, -7:], policy.aux_head(features))
+    th.testing.assert_close(policy.actor_input(features, obs)[:, -7:], policy.aux_estimate(features, obs))
+    assert policy.aux_head.in_features == policy.features_dim
 
 
 def test_state_check_gives_the_actor_the_true_target_relative_to_the_tcp():

@@ -9,8 +9,8 @@ policy object SB3's ``SAC`` drives (``SharedEncoderSACPolicy``).
   and its linear layer; master weights, LayerNorm, the MLP heads and all losses stay fp32.
 - Asymmetric critic: when the observation has a privileged ``"target"`` key (the true target pose), the
   critic sees it (with the target relative to the TCP); the actor does not.
-- Encoder signal: an optional aux head regresses the target relative to the TCP from the image features
-  (its loss trains the encoder beside the critic's), and the actor reads that estimate.
+- Encoder signal: an optional aux head regresses the target relative to the TCP from the image features and
+  the TCP pose (its loss trains the encoder beside the critic's), and the actor reads that estimate.
 
 Observation contract: ``spaces.Dict`` with ``"images"`` uint8 (C, H, W) and float vector keys: ``"tcp"``
 (for dqpipe: TCP position in metres and the first two columns of its rotation matrix, robot base frame,
@@ -216,7 +216,15 @@ class SharedEncoderSACPolicy(BasePolicy):
         self.critic_target.requires_grad_(False)
         self.aux_head: nn.Linear | None = None
         if aux_target:
+            # It estimates the target pose itself, and the TCP pose (known) is subtracted: the image features
+            # only have to hold where the target is. Regressing target − TCP from the features alone also
+            # asked them for the TCP pose, and on several objects they learned neither (aux loss flat at 0.15,
+            # benchmarks/RESULTS.md). A learned weight on the TCP input would need −10 (decimetres) per
+            # coordinate, out of Adam's reach in a run at a 3e-4 step. For the same reason the head estimates the
+            # target relative to its running mean (the table's spawn region sits 5 dm from the base).
             self.aux_head = nn.Linear(features_dim, error_dim)
+            self.register_buffer("aux_target_mean", th.zeros(error_dim))
+            self.register_buffer("aux_target_count", th.zeros((), dtype=th.long))
 
         lr = lr_schedule(1)
         self.actor.optimizer = self.optimizer_class(self.actor.parameters(), lr=lr, **self.optimizer_kwargs)
@@ -257,17 +265,22 @@ class SharedEncoderSACPolicy(BasePolicy):
         return self.encoder(images, bf16=self.bf16 and bf16_supported(images.device.type))
 
     @staticmethod
-    def target_error(obs: dict[str, th.Tensor]) -> th.Tensor:
+    def scaled_pose(pose: th.Tensor) -> th.Tensor:
+        """A ``tcp``/``target`` pose vector with its position part in decimetres (ERROR_POSITION_SCALE)."""
+        pose = pose.float().flatten(1)
+        return th.cat([pose[:, :3] * ERROR_POSITION_SCALE, pose[:, 3:]], dim=1)
+
+    @classmethod
+    def target_error(cls, obs: dict[str, th.Tensor]) -> th.Tensor:
         """``target − tcp`` feature-wise, the position part in decimetres (ERROR_POSITION_SCALE)."""
-        error = obs["target"].float().flatten(1) - obs["tcp"].float().flatten(1)
-        return th.cat([error[:, :3] * ERROR_POSITION_SCALE, error[:, 3:]], dim=1)
+        return cls.scaled_pose(obs["target"]) - cls.scaled_pose(obs["tcp"])
 
     def actor_input(self, features: th.Tensor, obs: dict[str, th.Tensor]) -> th.Tensor:
         inputs = [features, *(obs[k].float().flatten(1) for k in self.actor_keys)]
         if self.actor_sees_target:
             inputs.append(self.target_error(obs))
         elif self.aux_head is not None:
-            inputs.append(self.aux_head(features).detach())  # its estimate, from the images alone
+            inputs.append(self.aux_estimate(features, obs).detach())  # from the images (and the TCP), never the target
         return th.cat(inputs, dim=1)
 
     def critic_input(self, features: th.Tensor, obs: dict[str, th.Tensor]) -> th.Tensor:
@@ -276,9 +289,19 @@ class SharedEncoderSACPolicy(BasePolicy):
             inputs.append(self.target_error(obs))
         return th.cat(inputs, dim=1)
 
+    def aux_estimate(self, features: th.Tensor, obs: dict[str, th.Tensor]) -> th.Tensor:
+        """Estimate of :meth:`target_error`: the aux head's target pose (from the image features, scaled as
+        :meth:`scaled_pose`, about the running mean of the targets) minus the TCP pose."""
+        return self.aux_head(features) + self.aux_target_mean - self.scaled_pose(obs["tcp"])
+
     def aux_loss(self, features: th.Tensor, obs: dict[str, th.Tensor]) -> th.Tensor:
-        """MSE of the aux head's estimate of :meth:`target_error` from the image features."""
-        return F.mse_loss(self.aux_head(features), self.target_error(obs))
+        """MSE of :meth:`aux_estimate` against the true :meth:`target_error`; updates the running mean of
+        the targets (the plain mean of the first 100 batches, then an exponential one with rate 0.01)."""
+        with th.no_grad():
+            self.aux_target_count += 1
+            rate = max(0.01, 1.0 / float(self.aux_target_count))
+            self.aux_target_mean.lerp_(self.scaled_pose(obs["target"]).mean(0), rate)
+        return F.mse_loss(self.aux_estimate(features, obs), self.target_error(obs))
 
     def forward(self, obs: dict[str, th.Tensor], deterministic: bool = False) -> th.Tensor:
         return self._predict(obs, deterministic=deterministic)
