@@ -26,7 +26,6 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.logger import Logger
 
 from dqpipe.config import load_params
-from dqpipe.learn.allocator import reuse_freed_memory
 from dqpipe.learn.agent import make_agent
 
 VECTOR_DIM = 9  # tcp and target: position (3) + a 6-D rotation
@@ -118,10 +117,7 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--rounds", type=int, default=12)
     parser.add_argument("--variants", nargs="*", default=list(VARIANTS))
-    parser.add_argument("--glibc-malloc-defaults", action="store_true",
-                        help="skip dqpipe.learn.allocator's settings (training uses them): the before of that change")
     args = parser.parse_args()
-    allocator_tuned = False if args.glibc_malloc_defaults else reuse_freed_memory()
     rng = np.random.default_rng(0)
     image_shape = (6, args.image_size, args.image_size)
     ours_env = RandomImageEnv(image_shape, seed=0, with_target=True)
@@ -166,7 +162,6 @@ def main() -> None:
             replay[name] = {"bytes_per_transition": round(per_transition, 1),
                             "ratio_to_one_observation": round(per_transition / own_obs, 4)}
     result = {
-        "glibc_malloc_tuned": allocator_tuned,
         "batch_size": args.batch_size,
         "observation": {"ours": {"images": list(image_shape), "tcp": VECTOR_DIM, "target": VECTOR_DIM},
                         "sb3_default": {"images": list(image_shape), "tcp": VECTOR_DIM}},

@@ -41,7 +41,6 @@ import torch  # noqa: E402
 from dqpipe.config import load_params  # noqa: E402
 from dqpipe.evaluate import agent_policy, run_episodes  # noqa: E402
 from dqpipe.learn.agent import make_agent  # noqa: E402
-from dqpipe.learn.allocator import reuse_freed_memory  # noqa: E402
 from dqpipe.learn.train import make_env, training_env  # noqa: E402
 from dqpipe.profile import apply_profile  # noqa: E402
 from dqpipe.sim.robot import Robot  # noqa: E402
@@ -101,10 +100,7 @@ def main() -> None:
     parser.add_argument("--warmup-steps", type=int, default=30, help="untimed training steps before (b)")
     parser.add_argument("--validation-episodes", type=int, default=10, help="episodes of (c), scaled to a full round")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--glibc-malloc-defaults", action="store_true",
-                        help="skip dqpipe.learn.allocator's settings (training uses them): the before of that change")
     args = parser.parse_args()
-    allocator_tuned = False if args.glibc_malloc_defaults else reuse_freed_memory()
 
     with tempfile.TemporaryDirectory(prefix="bench_training_") as tmp:
         params_path = Path(tmp) / "params.yaml"
@@ -195,7 +191,6 @@ def main() -> None:
         },
         "timed_steps": {"env": len(env_before) + len(env_after), "minimal_scene": len(minimal_s),
                         "training": args.train_steps, "validation_episodes": len(specs)},
-        "glibc_malloc_tuned": allocator_tuned,
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__,
                     "load_average_1min": round(os.getloadavg()[0], 2)},
         "note": "mean ms per env step (env: resets included; training: collection, updates and resets); "

@@ -44,7 +44,6 @@ from dqpipe.config import Params
 from dqpipe.env import ReachEnv
 from dqpipe.evaluate import agent_policy, run_episodes, summarize_reach
 from dqpipe.io import write_json_atomic, write_text_atomic
-from dqpipe.learn.allocator import reuse_freed_memory
 from dqpipe.learn.agent import make_agent
 from dqpipe.task import episode_list
 
@@ -195,7 +194,6 @@ class TrainingRun:
         """Build the envs and the agent, then restore the checkpoint (a resume) or the initial weights
         (fine-tuning); return the steps already done. Every check runs before an old output is touched."""
         torch.set_num_threads(self.params.sac.torch_threads)
-        reuse_freed_memory()
         sac = self.params.sac
         state = self._resumable_state()
         self.env = env = training_env(self.params, self.object_ids, self.scene_dir, self.objects_manifest)
