@@ -232,7 +232,6 @@ class CameraRig:
         depth_m = linearise_depth(np.asarray(zbuffer, dtype=np.float32).reshape(size, size), self.depth_near_m, self.depth_far_m)
         return grey, depth_m
 
-
     def _camera_image(self, name: str, size: int):
         """PyBullet's (rgba, z-buffer) of one camera at ``size`` × ``size`` pixels (TinyRenderer, no shadows)."""
         _, _, rgba, zbuffer, _ = p.getCameraImage(
