@@ -1,0 +1,172 @@
+"""Can the image encoder see where the target is? A supervised bound on the aux head (issue 10; JSON).
+
+The learning configuration's aux head estimates the grasp target from the image features. In RL its loss
+competes with the critic's and its data come from the agent's own visits. This trains the same encoder and
+head (``SharedEncoderSACPolicy.aux_loss``: the target pose about its running mean, the known TCP pose
+subtracted), with the same Adam step and DrQ shifts, by plain regression on frames of noisy-oracle episodes
+of the training objects: no RL, no critic. On frames of other episodes it then measures the estimated
+target's position error (mm) and rotation error (rad), beside the mean-target predictor (a head that
+ignores the images: the blind level), by episode phase (the first frame at home; the last ten, near the
+target) and per object.
+
+If this bound sits near the blind level, the encoder cannot see the yaw at this resolution and no RL change
+will make it; if far below, the signal is lost in the RL training. Run from the repository root after
+`dvc repro scene` (one torch thread; collection ≈ 50 ms per frame, an update ≈ 60 ms):
+    python benchmarks/probe_target.py [--episodes 150] [--test-episodes 40] [--updates 3000]
+    python benchmarks/probe_target.py --cameras wrist      # zero the other cameras' channels
+"""
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+
+from dqpipe.config import load_params
+from dqpipe.env import ReachEnv
+from dqpipe.learn.policy import ERROR_POSITION_SCALE, IMAGES_KEY, SharedEncoderSACPolicy, random_shift
+from dqpipe.sim.cameras import CAMERA_NAMES
+from dqpipe.task import episode_list
+
+PHASES = {"first_frame": lambda t, n: t == 0, "last_10_frames": lambda t, n: t >= n - 10, "all_frames": lambda t, n: True}
+
+
+def collect(env: ReachEnv, specs, noise: float, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Every frame of noisy-oracle episodes: images, TCP and target features, step index, object index."""
+    frames: dict[str, list] = {"images": [], "tcp": [], "target": [], "step": [], "object": []}
+    for spec in specs:
+        observation, _ = env.reset(options={"episode": spec})
+        for t in range(env.cfg.max_steps):
+            frames["images"].append(observation["images"])
+            frames["tcp"].append(observation["tcp"])
+            frames["target"].append(observation["target"])
+            frames["step"].append(t)
+            frames["object"].append(env.object_ids.index(spec.object_id))
+            action = env.oracle_action() + rng.normal(0.0, noise, env.action_space.shape)
+            observation, *_ = env.step(np.clip(action, -1.0, 1.0).astype(np.float32))
+    return {k: np.stack(v) for k, v in frames.items()}
+
+
+def rotation_from_features(features: np.ndarray) -> np.ndarray:
+    """(N, 9) pose features (position, first two rotation columns) → (N, 3, 3) rotations (Gram–Schmidt)."""
+    a, b = features[:, 3:6], features[:, 6:9]
+    x = a / np.linalg.norm(a, axis=1, keepdims=True)
+    y = b - np.sum(x * b, axis=1, keepdims=True) * x
+    y = y / np.linalg.norm(y, axis=1, keepdims=True)
+    return np.stack([x, y, np.cross(x, y)], axis=2)
+
+
+def pose_errors(estimate: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame position error (m) and rotation angle (rad) between (N, 9) pose features."""
+    linear = np.linalg.norm(estimate[:, :3] - truth[:, :3], axis=1)
+    relative = np.einsum("nji,njk->nik", rotation_from_features(estimate), rotation_from_features(truth))
+    angle = np.arccos(np.clip((np.trace(relative, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0))
+    return linear, angle
+
+
+def estimate_targets(policy: SharedEncoderSACPolicy, data: dict[str, np.ndarray], batch: int = 512) -> np.ndarray:
+    """(N, 9) estimated target pose features (metres, rotation columns) from the images and the TCP."""
+    out = []
+    policy.set_training_mode(False)
+    with th.no_grad():
+        for start in range(0, len(data["tcp"]), batch):
+            obs = {k: th.as_tensor(data[k][start:start + batch]) for k in (IMAGES_KEY, "tcp", "target")}
+            features = policy.encode(obs[IMAGES_KEY])
+            scaled = policy.aux_estimate(features, obs) + policy.scaled_pose(obs["tcp"])
+            out.append(scaled.numpy())
+    estimate = np.concatenate(out).astype(np.float64)
+    estimate[:, :3] /= ERROR_POSITION_SCALE  # decimetres back to metres
+    return estimate
+
+
+def summary(estimate: np.ndarray, data: dict[str, np.ndarray], max_steps: int, object_ids) -> dict:
+    linear, angle = pose_errors(estimate, data["target"].astype(np.float64))
+    result = {}
+    for phase, keep in PHASES.items():
+        mask = np.array([keep(t, max_steps) for t in data["step"]])
+        result[phase] = {"linear_error_mm": round(1000 * float(np.mean(linear[mask])), 1),
+                         "angle_error_rad": round(float(np.mean(angle[mask])), 3)}
+    last = np.array([PHASES["last_10_frames"](t, max_steps) for t in data["step"]])
+    result["per_object_last_10_frames"] = {
+        object_id: {"linear_error_mm": round(1000 * float(np.mean(linear[last & (data["object"] == i)])), 1),
+                    "angle_error_rad": round(float(np.mean(angle[last & (data["object"] == i)])), 3)}
+        for i, object_id in enumerate(object_ids) if np.any(last & (data["object"] == i))
+    }
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--episodes", type=int, default=150, help="training episodes (all frames kept)")
+    parser.add_argument("--test-episodes", type=int, default=40, help="held-out episodes of the same objects")
+    parser.add_argument("--updates", type=int, default=3000)
+    parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--noise", type=float, default=0.1, help="std of the oracle's action noise (the warm-up's)")
+    parser.add_argument("--cameras", nargs="+", default=list(CAMERA_NAMES), choices=CAMERA_NAMES,
+                        help="cameras the encoder sees; the others' channels are zeroed")
+    parser.add_argument("--features-dim", type=int, default=None, help="default: params.yaml's sac.features_dim")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    th.set_num_threads(args.threads)
+    th.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    params = load_params()
+    ids = params.objects.train
+    env = ReachEnv(params=params, object_ids=ids, privileged=True)
+    env.reset(seed=args.seed)
+    center, half = params.scene.spawn_center_xy_m, params.scene.spawn_half_extent_m
+    # Episode seeds apart from evaluate.episode_seed's list and from each other.
+    started = time.perf_counter()
+    train = collect(env, episode_list(args.seed * 1000 + 11, args.episodes, ids, center, half), args.noise, rng)
+    test = collect(env, episode_list(args.seed * 1000 + 12, args.test_episodes, ids, center, half), args.noise, rng)
+    collect_s = time.perf_counter() - started
+    max_steps = env.cfg.max_steps
+    env.close()
+    hidden = [i for i, name in enumerate(CAMERA_NAMES) if name not in args.cameras]
+    for data in (train, test):
+        for i in hidden:
+            data["images"][:, 2 * i:2 * i + 2] = 0
+
+    observation_space = spaces.Dict({
+        IMAGES_KEY: spaces.Box(0, 255, train["images"].shape[1:], np.uint8),
+        "tcp": spaces.Box(-np.inf, np.inf, (9,), np.float32),
+        "target": spaces.Box(-np.inf, np.inf, (9,), np.float32),
+    })
+    policy = SharedEncoderSACPolicy(
+        observation_space, spaces.Box(-1.0, 1.0, (6,), np.float32), lambda _: params.sac.learning_rate,
+        features_dim=args.features_dim or params.sac.features_dim, aux_target=True,
+    )
+    images = th.as_tensor(train["images"])
+    tcp, target = th.as_tensor(train["tcp"]), th.as_tensor(train["target"])
+    optimizer = policy.critic.optimizer  # encoder + aux head (the Q heads get no gradient here)
+    started, losses = time.perf_counter(), []
+    policy.set_training_mode(True)
+    for update in range(args.updates):
+        index = th.randint(0, len(tcp), (args.batch_size,))
+        obs = {IMAGES_KEY: random_shift(images[index], 4), "tcp": tcp[index], "target": target[index]}
+        loss = policy.aux_loss(policy.encode(obs[IMAGES_KEY]), obs)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    train_s = time.perf_counter() - started
+
+    blind = np.tile(train["target"].astype(np.float64).mean(0), (len(test["tcp"]), 1))
+    print(json.dumps({
+        "frames": {"train": len(train["tcp"]), "test": len(test["tcp"])},
+        "cameras": args.cameras,
+        "updates": args.updates,
+        "aux_loss_median": {f"updates_{i}_{i + 500}": round(float(np.median(losses[i:i + 500])), 4)
+                            for i in range(0, args.updates, 500)},
+        "encoder_test": summary(estimate_targets(policy, test), test, max_steps, ids),
+        "encoder_train": summary(estimate_targets(policy, train), train, max_steps, ids)["all_frames"],
+        "mean_target_test": summary(blind, test, max_steps, ids),
+        "seconds": {"collect": round(collect_s), "train": round(train_s)},
+    }, indent=2))
+
+
+if __name__ == "__main__":
+    main()
