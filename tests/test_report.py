@@ -1,5 +1,6 @@
 """The report stage: figures and report.md from small but realistic metrics files written here."""
 
+import dataclasses
 import hashlib
 import json
 import re
@@ -235,13 +236,14 @@ def test_aggregate_cli_writes_report_json_and_figures(tmp_path, capsys):
     dirs = write_six_runs(tmp_path / "runs")
     out = tmp_path / "aggregate"
     assert main(["aggregate", "--runs", *map(str, dirs), "--out", str(out), "--window", "5", "--band", "std"]) == 0
-    data = json.loads((out / "aggregate.json").read_text())
-    assert data["train"]["euler"]["agent"]["linear_error_m"]["mean"] == pytest.approx(0.75)
-    assert len(data["runs"]) == 6
+    [group] = json.loads((out / "aggregate.json").read_text())["configurations"]
+    assert group["train"]["euler"]["agent"]["linear_error_m"]["mean"] == pytest.approx(0.75)
+    assert len(group["runs"]) == 6 and group["label"] == "eq9"
     text = (out / "report.md").read_text()
     assert "| linear error (m) | DQ | 0.11 | 0.200 ± 0.248 (n=3) |" in text
     assert "| linear error (m) | Euler | 0.71 | 0.750 ± 0.448 (n=3) |" in text
-    for name in (FIGURES["table_iii"], FIGURES["training_reward"]):
+    assert set(group["figures"]) == {"table_iii", "grasp_success", "training_reward"}
+    for name in group["figures"].values():
         assert_png(out / "figures" / name)
     # A run folder without metrics: one line naming the stage, exit status 2.
     (tmp_path / "empty").mkdir()
@@ -302,20 +304,63 @@ def test_report_of_an_agent_that_never_or_always_grasps(tmp_path, grasp):
         assert low <= grasp <= high
 
 
-def test_aggregate_refuses_to_average_two_reward_forms(tmp_path):
-    """dq runs of the eq9 and the progress form must not be averaged into one Table III row."""
-    import yaml as _yaml
+def _set_params(run_dir, **changes):
+    params = yaml.safe_load((run_dir / "params.yaml").read_text())
+    for dotted, value in changes.items():
+        *parents, key = dotted.split("__")
+        node = params
+        for parent in parents:
+            node = node.setdefault(parent, {})
+        node[key] = value
+    (run_dir / "params.yaml").write_text(yaml.safe_dump(params))
 
-    from dqpipe.errors import DqpipeError
-    from dqpipe.report import build_aggregate
+
+def test_aggregate_groups_runs_by_configuration_never_averaging_two(tmp_path):
+    """Regression: runs of two reward forms (or any other param) were averaged into one Table III row."""
+    from dqpipe.report import build_aggregate, group_runs
 
     dirs = write_six_runs(tmp_path / "runs")
-    params = _yaml.safe_load((dirs[0] / "params.yaml").read_text())
-    (dirs[0] / "params.yaml").write_text(_yaml.safe_dump({**params, "reward_form": "progress"}))
+    for d in dirs[:2]:  # dq seeds 1 and 2 in the progress form
+        _set_params(d, reward_form="progress")
+    _set_params(dirs[1], sac__gamma=0.95)  # ... and one of them with another discount
+    _set_params(dirs[3], assets__ycb_base_url="file:///elsewhere", sac__torch_threads=2)  # where from, how fast: same config
+    (dirs[4] / "git-revision").write_text("a" * 40 + "\n")
     runs = [load_run(d) for d in dirs]
-    with pytest.raises(DqpipeError, match="mix reward forms .*aggregate one form at a time"):
-        build_aggregate(runs, tmp_path / "out")
-    assert main(["aggregate", "--runs", *map(str, dirs), "--reward-form", "eq9", "--out", str(tmp_path / "eq9")]) == 0
+    groups = group_runs(runs)
+    assert [(g.label, [r.name for r in g.runs]) for g in groups] == [
+        ("progress (sac.gamma=0.99)", ["dq-1"]), ("progress (sac.gamma=0.95)", ["dq-2"]),
+        ("eq9", ["dq-3", "euler-1", "euler-2", "euler-3"])]
+    assert groups[2].differences == {"reward_form": "eq9", "sac.gamma": 0.99}
+    report = build_aggregate(runs, tmp_path / "out").read_text()
+    data = json.loads((tmp_path / "out" / "aggregate.json").read_text())
+    eq9 = data["configurations"][2]
+    assert eq9["train"]["dq"]["agent"]["linear_error_m"]["mean"] == pytest.approx(0.3)  # dq-3 alone, not 0.2
+    assert eq9["train"]["dq"]["runs"] == 1 and data["configurations"][0]["train"].keys() == {"dq"}
+    assert "**progress (sac.gamma=0.99):** no verdict: it needs runs of both rewards." in report
+    assert "## Configuration: eq9" in report and "The runs come from 1 commits (5 of unknown revision)" in report
+    for g in data["configurations"]:
+        for figure in g["figures"].values():
+            assert_png(tmp_path / "out" / "figures" / figure)
+
+
+def test_verdict_is_written_from_the_numbers(tmp_path):
+    from dqpipe.report import compare_rewards, verdict_markdown
+
+    runs = [load_run(d) for d in write_six_runs(tmp_path / "runs")]
+    comparison = compare_rewards(runs)
+    # dq linear 0.1/0.2/0.3 against euler 0.6/0.7/0.95: ranges apart; grasp 0.5/0.75/1 against 0/0.25/0.
+    assert comparison["linear_error_m"]["difference"] == pytest.approx(-0.55)
+    assert comparison["linear_error_m"]["wins"] and comparison["linear_error_m"]["beyond_seed_spread"]
+    text = verdict_markdown("eq9", comparison)
+    assert "linear error 0.200 against 0.750 m (DQ better by 0.550 m, beyond the spread over seeds" in text
+    assert "grasp success 0.75 against 0.08 (DQ better by 0.67, beyond" in text
+    assert text.endswith("DQ beats Euler beyond the spread over seeds on linear error, angle error, grasp success.")
+    # Overlapping seed ranges: better in the mean, but not beyond the spread.
+    close = [r if r.name != "dq-3" else dataclasses.replace(r, eval={**r.eval, "reach": {
+        **r.eval["reach"], "linear_error_m": {**r.eval["reach"]["linear_error_m"], "mean": 0.65}}}) for r in runs]
+    linear = compare_rewards(close)["linear_error_m"]
+    assert linear["wins"] and not linear["beyond_seed_spread"]
+    assert "within the spread over seeds" in verdict_markdown("eq9", compare_rewards(close))
 
 
 def test_run_table_has_one_row_per_run_from_its_metrics(tmp_path):

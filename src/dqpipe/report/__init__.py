@@ -11,10 +11,11 @@ Two entry points:
 
 - :func:`build_report` (the DVC ``report`` stage): one run, ``report.md`` and ``figures/*.png``;
 - ``python -m dqpipe.report aggregate --runs DIR... [--experiments exp.json] --out reports/aggregate``:
-  several runs (seeds) per reward, Fig. 3 with a band over seeds and Table III with t-intervals over seeds;
+  several runs grouped by configuration (``configurations``: all params but the reward and the seed), per
+  group a DQ-vs-Euler verdict, Table III and Fig. 4 with t-intervals over seeds and Fig. 3 with a band;
 - ``python -m dqpipe.report table --runs DIR... --out table.csv``: one row per run.
 
-Modules: ``inputs`` (metrics files) → ``statistics`` → ``figures`` and ``markdown`` (with ``provenance`` and
+Modules: ``inputs`` (metrics files) → ``configurations``, ``statistics`` → ``figures`` and ``markdown`` (with ``provenance`` and
 ``paper``'s figures) → ``single`` (one run) and ``aggregate`` (several).
 
 Figures are drawn with matplotlib's Agg renderer on ``matplotlib.figure.Figure`` objects (no pyplot
@@ -23,6 +24,7 @@ global state, no display needed).
 
 from dqpipe.report.aggregate import *  # noqa: F401,F403
 from dqpipe.report.cli import main  # noqa: F401
+from dqpipe.report.configurations import *  # noqa: F401,F403
 from dqpipe.report.figures import *  # noqa: F401,F403
 from dqpipe.report.inputs import *  # noqa: F401,F403
 from dqpipe.report.markdown import *  # noqa: F401,F403

@@ -167,3 +167,71 @@ def plot_validation(validations: Mapping[str, Mapping[str, np.ndarray]], finetun
         ax.legend(fontsize=8)
     fig.suptitle("Validation during training", fontsize=10)
     _save(fig, path)
+
+
+def plot_grasp_per_object_over_seeds(runs_by_reward: Mapping[str, Sequence], path: Path, *, title: str = "") -> None:
+    """Fig. 4 over seeds: grasp success per object and overall, one bar per reward and the oracle, trained
+    objects and (where evaluated) held-out objects in a second panel.
+
+    ``runs_by_reward``: ``{reward: [RunMetrics, ...]}``. A bar is the mean over the reward's runs of each
+    run's rate; its error bar the 95 % t-interval over runs (clipped to [0, 1]), or with one run the Wilson
+    interval over its episodes. The oracle does not learn: its bar is the mean over every run.
+    """
+    from dqpipe.report.statistics import seed_interval
+
+    splits = [("trained objects", "train")]
+    if any(r.eval.get("held_out") for runs in runs_by_reward.values() for r in runs):
+        splits.append(("held-out objects", "held_out"))
+
+    def section(run, split):
+        return run.eval if split == "train" else run.eval.get("held_out")
+
+    def rate_and_count(part):
+        return (part or {}).get("grasp", {}).get("success_rate"), int((part or {}).get("episodes", 0))
+
+    def bar(parts):
+        """Mean and (low, high) error-bar lengths of the rates of ``parts`` (one per run)."""
+        found = [(r, n) for r, n in map(rate_and_count, parts) if r is not None]
+        if not found:
+            return math.nan, (0.0, 0.0)
+        rates = [r for r, _ in found]
+        if len(rates) == 1:
+            low, high = wilson_interval(rates[0], found[0][1])
+        else:
+            entry = seed_interval(rates)
+            low, high = max(0.0, entry["ci95_low"]), min(1.0, entry["ci95_high"])
+        mean = float(np.mean(rates))
+        return mean, (max(mean - low, 0.0), max(high - mean, 0.0))
+
+    rewards = sorted(runs_by_reward)
+    labels_per_split = []
+    for _, split in splits:
+        objects = sorted({o for runs in runs_by_reward.values() for r in runs
+                          for o in (section(r, split) or {}).get("per_object", {})})
+        labels_per_split.append(objects + ["overall"])
+    fig = Figure(figsize=(max(6.0, 1.0 + 0.35 * (len(rewards) + 1) * sum(map(len, labels_per_split))), 4.2))
+    width = 0.8 / (len(rewards) + 1)
+    for i, ((panel, split), labels) in enumerate(zip(splits, labels_per_split)):
+        ax = fig.add_subplot(1, len(splits), i + 1)
+        x = np.arange(len(labels))
+        series = [(REWARD_LABELS.get(rw, rw) + f" (n={len(runs_by_reward[rw])})", _reward_colour(rw),
+                   lambda run, split=split: section(run, split), runs_by_reward[rw]) for rw in rewards]
+        every_run = [r for rw in rewards for r in runs_by_reward[rw]]
+        series.append(("oracle", "tab:gray", lambda run, split=split: (section(run, split) or {}).get("oracle"), every_run))
+        for j, (name, colour, pick, runs) in enumerate(series):
+            means, errors = [], ([], [])
+            for label in labels:
+                parts = [pick(r) if label == "overall" else (pick(r) or {}).get("per_object", {}).get(label) for r in runs]
+                mean, (low, high) = bar(parts)
+                means.append(mean)
+                errors[0].append(low)
+                errors[1].append(high)
+            ax.bar(x - 0.4 + (j + 0.5) * width, means, width, yerr=errors, capsize=2, color=colour, edgecolor="k",
+                   label=name)
+        ax.set_xticks(x, [lab.split("_", 1)[-1] for lab in labels], rotation=45, ha="right", fontsize=8)
+        ax.set_ylim(0, 1.05)
+        ax.set_ylabel("grasp success rate")
+        ax.set_title(f"Grasp success: {panel}" + (f", {title}" if title else ""), fontsize=10)
+        ax.grid(axis="y", alpha=0.3)
+        ax.legend(fontsize=7)
+    _save(fig, path)

@@ -139,6 +139,11 @@ class RunMetrics:
     curve: TrainingCurve | None = None
     reward_form: str = "eq9"
     """eq9 where the run predates the param (it was the only form)."""
+    params: Mapping = dataclasses.field(default_factory=dict)
+    """The run's params.yaml (empty where it was not given): what the aggregate report groups runs by."""
+    revision: str | None = None
+    """The git commit the run's code came from, where known (``git-revision`` beside ``metrics/``, or the
+    experiment's commit)."""
 
 
 def load_run(run_dir: Path) -> RunMetrics:
@@ -151,9 +156,11 @@ def load_run(run_dir: Path) -> RunMetrics:
     reward = metrics.get("reward", raw.get("reward"))
     if reward is None:
         raise AssetError(f"{run_dir}: neither metrics/eval.json nor params.yaml names the reward: re-run `dvc repro evaluate`")
+    revision_file = run_dir / "git-revision"
+    revision = revision_file.read_text().strip() or None if revision_file.exists() else None
     return RunMetrics(name=run_dir.name, reward=reward, seed=metrics.get("seed", raw.get("seed")), eval=metrics,
                       curve=read_training_curve(run_dir / "metrics"),
-                      reward_form=metrics.get("reward_form", raw.get("reward_form", "eq9")))
+                      reward_form=metrics.get("reward_form", raw.get("reward_form", "eq9")), params=raw, revision=revision)
 
 
 def _file_data(files: Mapping | None, path: str) -> dict | None:
@@ -194,5 +201,6 @@ def runs_from_exp_show(exp_show: Sequence[Mapping], eval_path: str = "metrics/ev
         rev = str(entry.get("rev", "?"))
         name = entry.get("name") or (rev[:7] if len(rev) == 40 else rev)
         runs.append(RunMetrics(name=name, reward=reward, seed=metrics.get("seed", params.get("seed")), eval=metrics,
-                               reward_form=metrics.get("reward_form", params.get("reward_form", "eq9"))))
+                               reward_form=metrics.get("reward_form", params.get("reward_form", "eq9")), params=params,
+                               revision=rev if len(rev) == 40 else None))
     return runs

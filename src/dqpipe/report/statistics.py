@@ -92,3 +92,43 @@ def aggregate_table_iii(runs: Sequence[RunMetrics], split: str = "train") -> dic
 
 def _split(metrics: Mapping, split: str) -> Mapping | None:
     return metrics if split == "train" else metrics.get(split)
+
+
+AGENT_MEASURES = (("linear_error_m", "linear error", "m", "lower"), ("angle_error_rad", "angle error", "rad", "lower"),
+                  ("grasp_success_rate", "grasp success", "", "higher"))
+"""The agent's measures a DQ-vs-Euler verdict weighs: key, name, unit, which direction is better."""
+
+
+def agent_value(run: RunMetrics, measure: str, split: str = "train") -> float | None:
+    """One run's agent figure of ``measure`` (:data:`AGENT_MEASURES`) on ``split``: the mean over its episodes."""
+    section = _split(run.eval, split)
+    if not section:
+        return None
+    if measure == "grasp_success_rate":
+        return (section.get("grasp") or {}).get("success_rate")
+    return ((section.get("reach") or {}).get(measure) or {}).get("mean")
+
+
+def compare_rewards(runs: Sequence[RunMetrics], split: str = "train", better: str = "dq", other: str = "euler") -> dict:
+    """``better`` against ``other`` on each of :data:`AGENT_MEASURES`, over the runs (seeds) of each reward.
+
+    Per measure: both rewards' per-run values, their means, ``difference`` (``better``'s mean minus
+    ``other``'s), ``wins`` (``better`` is better in the mean), ``beyond_seed_spread`` (the two rewards' ranges
+    over seeds do not overlap: every seed of one beats every seed of the other) and Welch's two-sided ``p``
+    (NaN with fewer than two runs a side). Empty when either reward has no runs.
+    """
+    out: dict = {}
+    for measure, _, _, direction in AGENT_MEASURES:
+        values = {reward: [v for r in runs if r.reward == reward for v in [agent_value(r, measure, split)] if v is not None]
+                  for reward in (better, other)}
+        a, b = values[better], values[other]
+        if not a or not b:
+            continue
+        difference = float(np.mean(a) - np.mean(b))
+        wins = difference < 0 if direction == "lower" else difference > 0
+        overlap = max(a) >= min(b) and max(b) >= min(a)
+        p = float(stats.ttest_ind(a, b, equal_var=False).pvalue) if len(a) > 1 and len(b) > 1 else math.nan
+        out[measure] = {better: a, other: b, f"{better}_mean": float(np.mean(a)), f"{other}_mean": float(np.mean(b)),
+                        "difference": difference, "wins": bool(wins), "beyond_seed_spread": not overlap,
+                        "welch_p": p}
+    return out
