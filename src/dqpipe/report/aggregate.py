@@ -67,11 +67,12 @@ def verdict_markdown(label: str, comparison: Mapping) -> str:
             continue
         digits = 2 if measure == "grasp_success_rate" else 3
         unit_text = f" {unit}" if unit else ""
-        spread = "beyond" if c["beyond_seed_spread"] else "within"
+        spread = {True: "beyond the spread over seeds", False: "within the spread over seeds",
+                  None: "one run on a side"}[c["beyond_seed_spread"]]
         p = f", Welch p = {c['welch_p']:.2g}" if math.isfinite(c["welch_p"]) else ""
         parts.append(f"{name} {c['dq_mean']:.{digits}f} against {c['euler_mean']:.{digits}f}{unit_text} "
                      f"({'DQ better' if c['wins'] else 'Euler better' if c['difference'] else 'equal'} by "
-                     f"{abs(c['difference']):.{digits}f}{unit_text}, {spread} the spread over seeds{p})")
+                     f"{abs(c['difference']):.{digits}f}{unit_text}, {spread}{p})")
         if c["beyond_seed_spread"]:
             (beyond if c["wins"] else behind).append(name)
     wins = [name for measure, name, _, _ in AGENT_MEASURES if comparison.get(measure, {}).get("wins")]
@@ -83,7 +84,8 @@ def verdict_markdown(label: str, comparison: Mapping) -> str:
     else:
         summary = "DQ does not beat Euler on any measure"
     if n_dq < 2 or n_euler < 2:
-        summary += " (one seed on a side: no spread to compare with)"
+        summary = (f"DQ is better in the mean on {', '.join(wins)}" if wins else "DQ is not better on any measure") + (
+            ", with one run on a side: no spread over seeds to judge it against")
     return f"**{label}** ({n_dq} DQ and {n_euler} Euler runs, means over runs, DQ first): " + "; ".join(parts) + f". {summary}."
 
 

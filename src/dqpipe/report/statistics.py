@@ -114,7 +114,8 @@ def compare_rewards(runs: Sequence[RunMetrics], split: str = "train", better: st
 
     Per measure: both rewards' per-run values, their means, ``difference`` (``better``'s mean minus
     ``other``'s), ``wins`` (``better`` is better in the mean), ``beyond_seed_spread`` (the two rewards' ranges
-    over seeds do not overlap: every seed of one beats every seed of the other) and Welch's two-sided ``p``
+    over seeds do not overlap: every seed of one beats every seed of the other; None with one run on a side)
+    and Welch's two-sided ``p``
     (NaN with fewer than two runs a side). Empty when either reward has no runs.
     """
     out: dict = {}
@@ -126,9 +127,10 @@ def compare_rewards(runs: Sequence[RunMetrics], split: str = "train", better: st
             continue
         difference = float(np.mean(a) - np.mean(b))
         wins = difference < 0 if direction == "lower" else difference > 0
-        overlap = max(a) >= min(b) and max(b) >= min(a)
+        # With one run on a side there is no spread to be beyond.
+        beyond = None if len(a) < 2 or len(b) < 2 else not (max(a) >= min(b) and max(b) >= min(a))
         p = float(stats.ttest_ind(a, b, equal_var=False).pvalue) if len(a) > 1 and len(b) > 1 else math.nan
         out[measure] = {better: a, other: b, f"{better}_mean": float(np.mean(a)), f"{other}_mean": float(np.mean(b)),
-                        "difference": difference, "wins": bool(wins), "beyond_seed_spread": not overlap,
+                        "difference": difference, "wins": bool(wins), "beyond_seed_spread": beyond,
                         "welch_p": p}
     return out
