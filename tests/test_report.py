@@ -279,6 +279,7 @@ def test_runs_from_dvc_exp_show_json():
     runs = runs_from_exp_show([workspace, baseline])
     # The unnamed experiment takes its range's name; an unnamed commit its short sha.
     assert [(r.name, r.reward, r.seed, r.curve) for r in runs] == [("main", "dq", 1, None), ("exp-euler-2", "euler", 2, None)]
+    assert [r.revision for r in runs] == ["a" * 40] * 2  # an experiment ran its baseline commit's code
     table = aggregate_table_iii(runs)
     assert table["euler"]["agent"]["linear_error_m"]["mean"] == pytest.approx(0.7)
     assert fmt_interval(table["euler"]["agent"]["linear_error_m"]) == "0.700 (n=1, no interval)"
@@ -324,20 +325,23 @@ def test_aggregate_groups_runs_by_configuration_never_averaging_two(tmp_path):
         _set_params(d, reward_form="progress")
     _set_params(dirs[1], sac__gamma=0.95)  # ... and one of them with another discount
     _set_params(dirs[3], assets__ycb_base_url="file:///elsewhere", sac__torch_threads=2)  # where from, how fast: same config
-    (dirs[4] / "git-revision").write_text("a" * 40 + "\n")
+    for d in dirs:  # one commit, but for the last run: other code, never averaged with the rest
+        (d / "git-revision").write_text(("b" if d == dirs[5] else "a") * 40 + "\n")
     runs = [load_run(d) for d in dirs]
     groups = group_runs(runs)
     assert [(g.label, [r.name for r in g.runs]) for g in groups] == [
         ("progress (sac.gamma=0.99)", ["dq-1"]), ("progress (sac.gamma=0.95)", ["dq-2"]),
-        ("eq9", ["dq-3", "euler-1", "euler-2", "euler-3"])]
-    assert groups[2].differences == {"reward_form": "eq9", "sac.gamma": 0.99}
+        ("eq9 (code revision=aaaaaaaaaa)", ["dq-3", "euler-1", "euler-2"]), ("eq9 (code revision=bbbbbbbbbb)", ["euler-3"])]
+    assert groups[2].differences == {"code revision": "a" * 10, "reward_form": "eq9", "sac.gamma": 0.99}
     report = build_aggregate(runs, tmp_path / "out").read_text()
     data = json.loads((tmp_path / "out" / "aggregate.json").read_text())
     eq9 = data["configurations"][2]
     assert eq9["train"]["dq"]["agent"]["linear_error_m"]["mean"] == pytest.approx(0.3)  # dq-3 alone, not 0.2
     assert eq9["train"]["dq"]["runs"] == 1 and data["configurations"][0]["train"].keys() == {"dq"}
+    assert eq9["train"]["euler"]["agent"]["linear_error_m"]["mean"] == pytest.approx(0.65)  # euler-1, -2: not -3
     assert "**progress (sac.gamma=0.99):** no verdict: it needs runs of both rewards." in report
-    assert "## Configuration: eq9" in report and "The runs come from 1 commits (5 of unknown revision)" in report
+    assert "## Configuration: eq9 (code revision=aaaaaaaaaa)" in report and "The runs come from 2 commits:" in report
+    assert "| euler-3 | eq9 (code revision=bbbbbbbbbb) | euler | 3 | 4 | bbbbbbbbbb |" in report
     for g in data["configurations"]:
         for figure in g["figures"].values():
             assert_png(tmp_path / "out" / "figures" / figure)

@@ -140,8 +140,9 @@ def build_aggregate(runs: Sequence[RunMetrics], out_dir: Path, *, smoothing_wind
     with atomic_dir(out_dir) as tmp:
         figures = tmp / figures_subdir
         figures.mkdir(parents=True)
-        for group in group_runs(runs):
-            names = {k: f"{Path(v).stem}_{group.slug}.png" for k, v in FIGURES.items()}
+        for number, group in enumerate(group_runs(runs), start=1):
+            # Numbered file names: a label can be long (every param that sets a group apart).
+            names = {k: f"{Path(v).stem}_{number}_{group.reward_form}.png" for k, v in FIGURES.items()}
             table = aggregate_table_iii(group.runs, "train")
             plot_table_iii(table, figures / names["table_iii"])
             by_reward: dict[str, list[RunMetrics]] = {}

@@ -1,9 +1,10 @@
 """Which runs may be averaged together: runs grouped by their configuration, all params but the reward and
-the seed.
+the seed, and by the code revision they ran where it is known.
 
 The aggregate report compares the rewards within a configuration, over its seeds. Averaging runs whose other
-params differ (the paper's Eq. 9 and the learning configuration, say, or two learning rates) would blend two
-experiments into one row, so every group is one configuration, named by what sets it apart from the others.
+params differ (the paper's Eq. 9 and the learning configuration, say, or two learning rates), or whose code
+differs, would blend two experiments into one row, so every group is one configuration of one code revision,
+named by what sets it apart from the others.
 """
 
 from __future__ import annotations
@@ -51,25 +52,22 @@ class ConfigurationGroup:
     differences: Mapping[str, object]
     runs: tuple[RunMetrics, ...]
 
-    @property
-    def slug(self) -> str:
-        """A file-name-safe form of the label."""
-        return "".join(c if c.isalnum() or c in "-_." else "-" for c in self.label).strip("-") or "runs"
-
 
 def _value(value: object) -> str:
     return json.dumps(value, sort_keys=True) if not isinstance(value, str) else value
 
 
 def group_runs(runs: Sequence[RunMetrics]) -> list[ConfigurationGroup]:
-    """Runs grouped by :func:`configuration` of their params (runs without params: by reward form alone), in
-    order of first appearance. Each group is labelled by its reward form plus, where two groups share a form,
+    """Runs grouped by :func:`configuration` of their params (runs without params: by reward form alone) and
+    their code revision where known (runs of unknown revision group together), in order of first appearance. Each group is labelled by its reward form plus, where two groups share a form,
     the params that tell them apart."""
     keyed: dict[str, list[RunMetrics]] = {}
     configs: dict[str, dict] = {}
     for run in runs:
         config = configuration(run.params) if run.params else {}
         config["reward_form"] = run.reward_form
+        if run.revision:
+            config["code revision"] = run.revision[:10]
         key = json.dumps(config, sort_keys=True, default=str)
         keyed.setdefault(key, []).append(run)
         configs[key] = config

@@ -142,8 +142,8 @@ class RunMetrics:
     params: Mapping = dataclasses.field(default_factory=dict)
     """The run's params.yaml (empty where it was not given): what the aggregate report groups runs by."""
     revision: str | None = None
-    """The git commit the run's code came from, where known (``git-revision`` beside ``metrics/``, or the
-    experiment's commit)."""
+    """The git commit the run's code came from, where known (``git-revision`` beside ``metrics/``, or an
+    experiment's baseline commit)."""
 
 
 def load_run(run_dir: Path) -> RunMetrics:
@@ -178,10 +178,12 @@ def runs_from_exp_show(exp_show: Sequence[Mapping], eval_path: str = "metrics/ev
     """
     entries = []
     for top in exp_show:
-        entries.append(top)
+        # The code an experiment ran is its baseline commit's (the experiment's own commit adds its results).
+        baseline = top.get("rev") if len(str(top.get("rev", ""))) == 40 else None
+        entries.append({**top, "baseline": baseline})
         for exp_range in top.get("experiments") or ():
             for rev in exp_range.get("revs") or ():
-                entries.append({**rev, "name": rev.get("name") or exp_range.get("name")})
+                entries.append({**rev, "name": rev.get("name") or exp_range.get("name"), "baseline": baseline})
     # A committed revision's name beats "workspace" when both report the same file.
     entries.sort(key=lambda e: e.get("rev") == "workspace")
     runs, seen = [], set()
@@ -202,5 +204,5 @@ def runs_from_exp_show(exp_show: Sequence[Mapping], eval_path: str = "metrics/ev
         name = entry.get("name") or (rev[:7] if len(rev) == 40 else rev)
         runs.append(RunMetrics(name=name, reward=reward, seed=metrics.get("seed", params.get("seed")), eval=metrics,
                                reward_form=metrics.get("reward_form", params.get("reward_form", "eq9")), params=params,
-                               revision=rev if len(rev) == 40 else None))
+                               revision=entry.get("baseline")))
     return runs
