@@ -27,6 +27,7 @@ from stable_baselines3.common.logger import Logger
 
 from dqpipe.config import load_params
 from dqpipe.learn.agent import make_agent
+from dqpipe.learn.buffer import uint8_to_bf16_bits
 
 VECTOR_DIM = 9  # tcp and target: position (3) + a 6-D rotation
 
@@ -60,6 +61,8 @@ def _fill_random(arrays: dict[str, np.ndarray], rng: np.random.Generator) -> Non
     for arr in arrays.values():
         if arr.dtype == np.uint8:
             arr[...] = rng.integers(0, 256, arr.shape, dtype=np.uint8)
+        elif arr.dtype == np.uint16:  # images stored as bf16 bits (CompactDictReplayBuffer's bf16_images)
+            arr[...] = uint8_to_bf16_bits(rng.integers(0, 256, arr.shape, dtype=np.uint8))
         else:
             arr[...] = rng.normal(size=arr.shape).astype(arr.dtype)
 
@@ -85,7 +88,7 @@ def build_sb3(env: gym.Env, buffer_size: int, batch_size: int, rng: np.random.Ge
 
 def build_ours(env: gym.Env, buffer_size: int, batch_size: int, rng: np.random.Generator, **options) -> SAC:
     """params.yaml's ``sac`` with the benchmark's sizes; ``options``: SacParams fields or make_agent's layout."""
-    layout = {k: options.pop(k) for k in ("encoder_strides", "encoder_kernel_sizes") if k in options}
+    layout = {k: options.pop(k) for k in ("encoder_strides", "encoder_kernel_sizes", "buffer_bf16_images") if k in options}
     sac = dataclasses.replace(load_params().sac, batch_size=batch_size, buffer_size=buffer_size, learning_starts=0,
                               train_freq=1, device="cpu", **options)
     model = make_agent(env, sac, 0, **layout)
@@ -103,6 +106,7 @@ VARIANTS = {
     "ours_aux_encoder": dict(encoder="aux"),
     "sb3_default": None,
     "ours_fp32": dict(precision="fp32"),
+    "ours_uint8_buffer": dict(buffer_bf16_images=False),
     "ours_no_augment": dict(augment=False),
     "ours_prev_encoder_3x3_s2211": dict(encoder_strides=(2, 2, 1, 1), encoder_kernel_sizes=(3, 3, 3, 3)),
 }

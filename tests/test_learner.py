@@ -298,6 +298,63 @@ def test_buffer_pickled_before_channels_last_storage_still_loads():
     assert int(expected[1, 5, 3, 4]) == 77
 
 
+def test_bf16_bits_of_every_uint8_value_are_torchs_bf16_and_round_trip():
+    from dqpipe.learn.buffer import bf16_bits_to_uint8, uint8_to_bf16_bits
+
+    values = np.arange(256, dtype=np.uint8)
+    bits = uint8_to_bf16_bits(values)
+    assert np.array_equal(th.from_numpy(bits).view(th.bfloat16).float().numpy(), values.astype(np.float32))
+    assert np.array_equal(bits, th.from_numpy(values).to(th.bfloat16).view(th.int16).numpy().view(np.uint16))
+    assert np.array_equal(bf16_bits_to_uint8(bits), values)
+
+
+def test_bf16_image_storage_samples_the_same_values_and_pickles_uint8():
+    space = PointReachEnv().observation_space
+    action_space = spaces.Box(-1, 1, (3,), np.float32)
+    buffers = [CompactDictReplayBuffer(40, space, action_space, device="cpu", seed=3, augment_pad=2, bf16_images=b)
+               for b in (False, True)]
+    rng = np.random.default_rng(0)
+    for k in range(60):  # wraps around the ring
+        obs = {"images": rng.integers(0, 256, (1, *IMG), dtype=np.uint8), "tcp": np.full((1, 7), k, np.float32),
+               "target": np.zeros((1, 7), np.float32)}
+        nxt = {**obs, "images": rng.integers(0, 256, (1, *IMG), dtype=np.uint8)}
+        for buf in buffers:
+            buf.add(obs, nxt, np.zeros((1, 3), np.float32), np.array([0.0]), np.array([k % 9 == 8]), [{}])
+    plain, bf16 = buffers
+    assert bf16.nbytes() - plain.nbytes() == plain.observations["images"].nbytes  # twice the image bytes
+    assert bf16.nbytes() == CompactDictReplayBuffer.estimate_nbytes(space, action_space, 40, bf16_images=True)
+    a, b = plain.sample(32), bf16.sample(32)
+    for key in ("observations", "next_observations"):
+        images = getattr(b, key)["images"]
+        assert images.dtype == th.bfloat16 and images.is_contiguous(memory_format=th.channels_last)
+        assert th.equal(images.float(), getattr(a, key)["images"].float())
+    restored = pickle.loads(pickle.dumps(bf16))
+    assert restored.observations["images"].dtype == np.uint8 and not restored.bf16_images  # pickles stay uint8
+    assert np.array_equal(restored.observations["images"], plain.observations["images"])
+    restored.store_images_as_bf16(True)
+    assert th.equal(restored.sample(32).observations["images"].float(), plain.sample(32).observations["images"].float())
+
+
+def test_bf16_buffer_images_give_the_same_updates():
+    """The speed-up is exact: the encoder sees the same bf16 values whether the buffer or the encoder converts."""
+    from dqpipe.learn.policy import bf16_supported
+
+    if not bf16_supported("cpu"):
+        pytest.skip("this CPU has no native bf16: the buffer keeps uint8")
+
+    def run(bf16_images: bool | None) -> tuple[bool, dict[str, th.Tensor]]:
+        sac = dataclasses.replace(load_params(ROOT / "params.yaml").sac, **SMALL_SAC)
+        model = make_agent(PointReachEnv(), sac, 5, buffer_bf16_images=bf16_images)
+        model.learn(80)
+        return model.replay_buffer.bf16_images, model.policy.state_dict()
+
+    stored_bf16, with_bf16 = run(None)  # automatic: bf16 here
+    stored_uint8, without = run(False)
+    assert stored_bf16 and not stored_uint8
+    for key in with_bf16:
+        assert th.equal(with_bf16[key], without[key]), key
+
+
 # -- agent ------------------------------------------------------------------------------------------
 
 

@@ -61,6 +61,8 @@ class ImageSAC(SAC):
             ``warmup_noise``: demonstrations in the replay buffer) or ``"policy"`` (the current actor,
             sampled: fine-tuning fills the buffer with its own behaviour before updating).
         overlap: collect the next rollout while this one's updates run (see the module docstring).
+        bf16_buffer_images: store the replay buffer's images as bf16 (True), uint8 (False), or where the
+            encoder computes in bf16 on the CPU (None: :func:`bf16_buffer_images`); the updates are the same.
 
     Other arguments are SB3's ``SAC``'s; ``policy`` defaults to ``SharedEncoderSACPolicy``.
     """
@@ -77,6 +79,7 @@ class ImageSAC(SAC):
         warmup: str = "random",
         warmup_noise: float = 0.3,
         overlap: bool = False,
+        bf16_buffer_images: bool | None = None,
         **kwargs: Any,
     ):
         if warmup not in WARMUPS:
@@ -89,6 +92,7 @@ class ImageSAC(SAC):
         self.warmup, self.warmup_noise = warmup, warmup_noise
         self._warmup_rng = np.random.default_rng(kwargs.get("seed"))
         self.augment_pad = augment_pad
+        self.bf16_buffer_images = bf16_buffer_images
         super().__init__(policy, env, *args, **kwargs)  # type: ignore[arg-type]
 
     def _sample_action(self, learning_starts: int, action_noise=None, n_envs: int = 1):
@@ -169,11 +173,15 @@ class ImageSAC(SAC):
         return features, next_features
 
     def _buffer_shift_pad(self) -> int:
-        """Hand the random shift to a ``CompactDictReplayBuffer`` (done while gathering the batch, ~free);
-        return the shift ``train`` must still apply itself (other buffers). Called every ``train`` so a
-        buffer from ``load_replay_buffer`` follows this model's ``augment_pad``."""
+        """Hand the random shift to a ``CompactDictReplayBuffer`` (done while gathering the batch, ~free), and
+        its image storage (bf16 where the encoder computes in bf16 on the CPU); return the shift ``train`` must
+        still apply itself (other buffers). Called every ``train`` so a buffer from ``load_replay_buffer``
+        follows this model's ``augment_pad`` and precision."""
         if isinstance(self.replay_buffer, CompactDictReplayBuffer):
             self.replay_buffer.augment_pad = self.augment_pad
+            wanted = getattr(self, "bf16_buffer_images", None)  # models saved before the option: automatic
+            self.replay_buffer.store_images_as_bf16(
+                bf16_buffer_images(self.policy.bf16, self.device) if wanted is None else wanted)
             return 0
         return self.augment_pad
 
@@ -313,6 +321,13 @@ class _BackgroundUpdates:
         return self.stats
 
 
+def bf16_buffer_images(bf16_encoder: bool, device: th.device) -> bool:
+    """Whether the replay buffer stores its images as bf16: where the encoder computes in bf16 on the CPU (a
+    sampled batch then needs no conversion; on a GPU the conversion is cheap there and bf16 would double the
+    bytes sent to it)."""
+    return bool(bf16_encoder and bf16_supported(device) and th.device(device).type == "cpu")
+
+
 def make_agent(
     env: GymEnv,
     sac: SacParams,
@@ -328,6 +343,7 @@ def make_agent(
     encoder_channels: int = 32,
     encoder_strides: Sequence[int] = DEFAULT_STRIDES,
     encoder_kernel_sizes: Sequence[int] = DEFAULT_KERNEL_SIZES,
+    buffer_bf16_images: bool | None = None,
 ) -> ImageSAC:
     """An ``ImageSAC`` for a dqpipe env (one env; see :mod:`dqpipe.learn.policy` for the observation contract)
     with the settings of ``sac`` (:class:`~dqpipe.config.SacParams`, ``params.yaml``'s ``sac``).
@@ -341,13 +357,16 @@ def make_agent(
         augment_pad: DrQ random-shift range in pixels when ``sac.augment``.
         channels_last, encoder_channels, encoder_strides, encoder_kernel_sizes: the encoder's layout
             (``dqpipe.learn.encoder``); the defaults are the fastest measured that keep 16×16 positions at 84×84.
+        buffer_bf16_images: ``ImageSAC``'s ``bf16_buffer_images`` (None: automatic; for benchmarks and tests).
     """
     n_envs = env.num_envs if isinstance(env, VecEnv) else 1
     if n_envs != 1:
         raise ValueError(f"make_agent supports one env, got a VecEnv with {n_envs}")
-    check_buffer_fits(env.observation_space, env.action_space, sac.buffer_size, available_bytes=available_bytes)
     torch_device = get_device(sac.device)
     use_bf16 = bf16_supported(torch_device) if sac.precision in ("auto", "bf16") else False
+    bf16_images = bf16_buffer_images(use_bf16, torch_device) if buffer_bf16_images is None else buffer_bf16_images
+    check_buffer_fits(env.observation_space, env.action_space, sac.buffer_size, available_bytes=available_bytes,
+                      bf16_images=bf16_images)
     pad = augment_pad if sac.augment else 0
     return ImageSAC(
         SharedEncoderSACPolicy,
@@ -361,7 +380,7 @@ def make_agent(
         train_freq=sac.train_freq,
         gradient_steps=sac.gradient_steps,
         replay_buffer_class=CompactDictReplayBuffer,
-        replay_buffer_kwargs={"seed": seed, "augment_pad": pad},
+        replay_buffer_kwargs={"seed": seed, "augment_pad": pad, "bf16_images": bf16_images},
         policy_kwargs={
             "features_dim": sac.features_dim,
             "asymmetric": sac.asymmetric,
@@ -379,6 +398,7 @@ def make_agent(
         warmup=sac.warmup if warmup is None else warmup,
         warmup_noise=sac.warmup_noise,
         overlap=sac.overlap,
+        bf16_buffer_images=buffer_bf16_images,
         tensorboard_log=tensorboard_log,
         verbose=verbose,
         seed=seed,

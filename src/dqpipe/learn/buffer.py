@@ -26,6 +26,12 @@ want that order, and converting channel-first uint8 to channels-last bf16 costs 
 dtype conversion (``benchmarks/RESULTS.md``). ``observations[key]`` of an image key is therefore
 (buffer_size, H, W, C).
 
+bf16 images (``bf16_images``): where the encoder computes in bf16 on the CPU, image keys are stored as bf16
+(the bit patterns in uint16 arrays; the integers 0..255 are exact in bf16) and sampled as bf16 tensors of the
+raw 0..255 values, so the update skips converting every sampled batch (512 images: slower than gathering
+them twice the bytes; ``benchmarks/RESULTS.md``). Twice the memory; pickles keep uint8 images either way,
+and :meth:`CompactDictReplayBuffer.store_images_as_bf16` converts a loaded buffer in place.
+
 DrQ random shift (``augment_pad`` > 0): ``sample`` crops every sampled image (obs and next_obs
 independently) at its own random offset in [-pad, pad] pixels from the edge-replicated image while
 gathering the batch, i.e. the augmentation is the batch gather itself (a few slice copies per image,
@@ -60,15 +66,27 @@ def is_image_space(space: spaces.Space) -> bool:
     return isinstance(space, spaces.Box) and space.dtype == np.uint8 and len(space.shape) == 3
 
 
-def _obs_nbytes(observation_space: spaces.Dict) -> int:
-    """Bytes of one observation (all keys)."""
-    return int(sum(int(np.prod(s.shape)) * np.dtype(s.dtype).itemsize for s in observation_space.spaces.values()))
+def _obs_nbytes(observation_space: spaces.Dict, bf16_images: bool = False) -> int:
+    """Bytes of one stored observation (all keys; image keys 2 bytes a value with ``bf16_images``)."""
+    return int(sum(int(np.prod(s.shape)) * (2 if bf16_images and is_image_space(s) else np.dtype(s.dtype).itemsize)
+                   for s in observation_space.spaces.values()))
 
 
-def _slot_nbytes(observation_space: spaces.Dict, action_space: spaces.Space) -> int:
+def _slot_nbytes(observation_space: spaces.Dict, action_space: spaces.Space, bf16_images: bool = False) -> int:
     """Bytes one slot costs: the observation, the action (float32), reward, done and timeout (float32 each)
     and the has-transition flag (1 byte)."""
-    return _obs_nbytes(observation_space) + 4 * get_action_dim(action_space) + 3 * 4 + 1
+    return _obs_nbytes(observation_space, bf16_images) + 4 * get_action_dim(action_space) + 3 * 4 + 1
+
+
+def uint8_to_bf16_bits(images: np.ndarray) -> np.ndarray:
+    """uint8 values → the uint16 bit patterns of the same values in bf16 (exact: 0..255 need 8 significant bits,
+    so the top half of the float32 is the bf16)."""
+    return (images.astype(np.float32).view(np.uint32) >> 16).astype(np.uint16)
+
+
+def bf16_bits_to_uint8(bits: np.ndarray) -> np.ndarray:
+    """The inverse of :func:`uint8_to_bf16_bits` (for values that came from uint8)."""
+    return (bits.astype(np.uint32) << 16).view(np.float32).astype(np.uint8)
 
 
 class CompactDictReplayBuffer(DictReplayBuffer):
@@ -89,6 +107,8 @@ class CompactDictReplayBuffer(DictReplayBuffer):
             with the buffer, so a resumed run continues the same stream).
         augment_pad: DrQ random-shift range in pixels applied by ``sample`` to image keys (0: none).
             ``_get_samples`` (explicit indices) never shifts unless given ``shifts``.
+        bf16_images: store image keys as bf16 and sample them as bf16 tensors of 0..255 (see the module
+            docstring); False keeps them in their space's dtype (uint8).
     """
 
     def __init__(
@@ -102,6 +122,7 @@ class CompactDictReplayBuffer(DictReplayBuffer):
         handle_timeout_termination: bool = True,
         seed: int | None = None,
         augment_pad: int = 0,
+        bf16_images: bool = False,
     ):
         if n_envs != 1:
             raise ValueError(f"CompactDictReplayBuffer supports n_envs=1 only, got n_envs={n_envs}")
@@ -119,8 +140,10 @@ class CompactDictReplayBuffer(DictReplayBuffer):
         n = buffer_size
         self.augment_pad = int(augment_pad)
         self.image_keys = tuple(k for k, space in observation_space.spaces.items() if is_image_space(space))
+        self.bf16_images = bool(bf16_images)
         self.observations = {
-            key: np.zeros((n, *self._stored_shape(key, space.shape)), dtype=space.dtype)
+            key: np.zeros((n, *self._stored_shape(key, space.shape)),
+                          dtype=np.uint16 if self.bf16_images and key in self.image_keys else space.dtype)
             for key, space in observation_space.spaces.items()
         }
         self.actions = np.zeros((n, self.action_dim), dtype=np.float32)
@@ -143,7 +166,10 @@ class CompactDictReplayBuffer(DictReplayBuffer):
         """One observation's ``key`` (any leading n_envs=1 axis) in the ring's per-slot layout."""
         space_shape = self.obs_shape[key]
         value = np.asarray(value).reshape(space_shape)
-        return value.transpose(1, 2, 0) if key in self.image_keys else value
+        if key not in self.image_keys:
+            return value
+        value = value.transpose(1, 2, 0)
+        return uint8_to_bf16_bits(value) if self.bf16_images else value
 
     # -- size -------------------------------------------------------------------------------------
 
@@ -153,9 +179,20 @@ class CompactDictReplayBuffer(DictReplayBuffer):
         return int(sum(a.nbytes for a in arrays) + self.has_transition.nbytes)
 
     @staticmethod
-    def estimate_nbytes(observation_space: spaces.Dict, action_space: spaces.Space, buffer_size: int) -> int:
+    def estimate_nbytes(observation_space: spaces.Dict, action_space: spaces.Space, buffer_size: int,
+                        bf16_images: bool = False) -> int:
         """Bytes a buffer of ``buffer_size`` slots will hold, without allocating it."""
-        return int(buffer_size) * _slot_nbytes(observation_space, action_space)
+        return int(buffer_size) * _slot_nbytes(observation_space, action_space, bf16_images)
+
+    def store_images_as_bf16(self, bf16: bool) -> None:
+        """Switch the image storage to bf16 (True) or back to uint8 (False), converting what it holds."""
+        bf16 = bool(bf16)
+        if bf16 == getattr(self, "bf16_images", False):
+            return
+        convert = uint8_to_bf16_bits if bf16 else bf16_bits_to_uint8
+        for key in self.image_keys:
+            self.observations[key] = convert(self.observations[key])
+        self.bf16_images = bf16
 
     def n_transitions(self) -> int:
         """Sampleable transitions now in the buffer."""
@@ -304,14 +341,31 @@ class CompactDictReplayBuffer(DictReplayBuffer):
     def _obs_to_torch(self, obs: dict[str, np.ndarray]) -> dict[str, th.Tensor]:
         """Tensors without a copy; image keys as (B, C, H, W) views of the (B, H, W, C) arrays
         (channels_last memory order)."""
-        return {
-            k: self.to_torch(v, copy=False).permute(0, 3, 1, 2) if k in self.image_keys else self.to_torch(v, copy=False)
-            for k, v in obs.items()
-        }
+        out = {}
+        for k, v in obs.items():
+            if k not in self.image_keys:
+                out[k] = self.to_torch(v, copy=False)
+                continue
+            images = th.from_numpy(v)
+            if getattr(self, "bf16_images", False):
+                images = images.view(th.bfloat16)
+            out[k] = images.to(self.device).permute(0, 3, 1, 2)
+        return out
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickle with uint8 images whatever the storage (half the bytes of bf16, and loadable either way)."""
+        state = self.__dict__.copy()
+        if getattr(self, "bf16_images", False):
+            state["observations"] = {k: bf16_bits_to_uint8(v) if k in self.image_keys else v
+                                     for k, v in self.observations.items()}
+            state["bf16_images"] = False
+        return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        """Unpickle; buffers pickled before channels-last image storage get their images transposed."""
+        """Unpickle (uint8 images; :meth:`store_images_as_bf16` switches); buffers pickled before channels-last
+        image storage get their images transposed."""
         self.__dict__.update(state)
+        self.bf16_images = state.get("bf16_images", False)
         if "image_keys" not in state:
             self.image_keys = tuple(k for k, s in self.observation_space.spaces.items() if is_image_space(s))
             for key in self.image_keys:
@@ -326,10 +380,12 @@ def check_buffer_fits(
     buffer_size: int,
     available_bytes: int | None = None,
     usable_fraction: float = 0.8,
+    bf16_images: bool = False,
 ) -> int:
     """Refuse a replay buffer that would not fit in memory, before any env step.
 
     Args:
+        bf16_images: the buffer will store its images as bf16 (twice the bytes).
         available_bytes: memory available to the run in bytes; default psutil's available memory.
         usable_fraction: share of the available memory the buffer may take (the rest is left for
             the simulator, torch and the OS).
@@ -339,10 +395,10 @@ def check_buffer_fits(
     """
     if available_bytes is None:
         available_bytes = int(psutil.virtual_memory().available)
-    needed = CompactDictReplayBuffer.estimate_nbytes(observation_space, action_space, buffer_size)
+    needed = CompactDictReplayBuffer.estimate_nbytes(observation_space, action_space, buffer_size, bf16_images)
     budget = usable_fraction * available_bytes
     if needed > budget:
-        largest = int(budget // _slot_nbytes(observation_space, action_space))
+        largest = int(budget // _slot_nbytes(observation_space, action_space, bf16_images))
         raise ConfigError(
             f"sac.buffer_size={buffer_size} needs {needed / _GIB:.1f} GiB but {available_bytes / _GIB:.1f} GiB "
             f"are available ({usable_fraction:.0%} usable for the replay buffer): use sac.buffer_size <= {largest}"

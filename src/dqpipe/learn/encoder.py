@@ -5,8 +5,9 @@ Linear → LayerNorm → tanh to a ``features_dim`` vector in (-1, 1). The flatt
 the image shape, so any resolution the convolutions leave at least 1×1 of works.
 
 Input: uint8 images (B, C, H, W) with values 0..255 (for dqpipe: 3 cameras × (grey, depth), channel
-first). The encoder divides by 255 itself (folded into the first conv's weights), so callers pass the
-raw uint8 tensors from the buffer. Images already in channels_last memory order (as
+first), or bf16 images of the same 0..255 values (exact in bf16; a buffer storing bf16 hands them over
+without a conversion). The encoder divides by 255 itself (folded into the first conv's weights), so callers
+pass the raw tensors from the buffer; fp32 images are taken to be in [0, 1]. Images already in channels_last memory order (as
 ``CompactDictReplayBuffer`` returns them) are converted to the compute dtype in one cheap elementwise
 copy; channel-first contiguous images need a layout-changing copy (several times slower on CPU).
 
@@ -111,14 +112,14 @@ class ImageEncoder(nn.Module):
         """Encode a batch of images.
 
         Args:
-            images: (B, C, H, W) uint8 (0..255) or float already in [0, 1]; any memory order,
-                channels_last is the cheap one.
+            images: (B, C, H, W) uint8 or bf16 (0..255), or another float dtype already in [0, 1]; any
+                memory order, channels_last is the cheap one.
             bf16: run the convolutions and the linear layer under bf16 autocast (weights stay fp32);
                 only ask for it where the device supports bf16 natively.
         Returns:
             fp32 (B, features_dim).
         """
-        if images.dtype != th.uint8:
+        if images.dtype not in (th.uint8, th.bfloat16):
             images = images * 255.0  # the first conv expects 0..255
         # One copy: uint8 → compute dtype (integers 0..255 are exact in bf16) in the conv memory layout.
         dtype = th.bfloat16 if bf16 else th.float32
