@@ -94,7 +94,7 @@ sac:
   precision: auto                    # auto (bf16 where the hardware has it) | bf16 | fp32
   asymmetric: true                   # the critics also see the true target pose (simulation only)
   torch_threads: 2
-  encoder: critic                    # critic (encoder trained by the critic loss) | aux (+ target-pose head) | state (actor sees the target)
+  encoder: critic                    # critic (encoder trained by the critic loss) | aux (+ target-pose head) | aux_only (by that head alone) | state (actor sees the target)
   aux_weight: 1.0                    # weight of the aux head's loss beside the critic loss
   warmup: random                     # the first learning_starts steps: random actions | oracle (noisy demonstrations)
   warmup_noise: 0.1                  # std of the oracle warm-up's action noise (at 0.3 the demos never descend: 97 mm final error)

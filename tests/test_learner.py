@@ -474,6 +474,25 @@ def test_aux_head_learns_to_locate_the_target_and_feeds_the_actor():
     assert policy.aux_head.in_features == policy.features_dim
 
 
+def test_aux_only_encoder_learns_from_the_aux_head_alone():
+    """sac.encoder aux_only: the critic's loss stops at the features, so with the aux head's weight at 0 the
+    encoder never moves (with aux it does), while the Q heads and the aux head still learn."""
+    moved = {}
+    for encoder in ("aux", "aux_only"):
+        model = _agent(PointReachEnv(), encoder=encoder, aux_weight=0.0, learning_starts=40)
+        before = {k: v.clone() for k, v in model.policy.state_dict().items()}
+        model.learn(60)
+        after = model.policy.state_dict()
+        changed = {k for k in before if not th.equal(before[k], after[k])}
+        moved[encoder] = {k.split(".")[0] for k in changed}
+    assert "encoder" in moved["aux"] and "encoder" not in moved["aux_only"]
+    assert {"critic", "actor"} <= moved["aux_only"]
+    model = _agent(PointReachEnv(), encoder="aux_only", aux_weight=1.0, learning_starts=40)
+    before = {k: v.clone() for k, v in model.policy.encoder.state_dict().items()}
+    model.learn(60)
+    assert any(not th.equal(before[k], v) for k, v in model.policy.encoder.state_dict().items())  # the aux loss
+
+
 def test_state_check_gives_the_actor_the_true_target_relative_to_the_tcp():
     env = PointReachEnv()
     model = _agent(env, encoder="state", learning_starts=1000)

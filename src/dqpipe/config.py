@@ -25,7 +25,7 @@ REWARD_FORMS = ("eq9", "progress")
 REWARD_LABELS = {"dq": "DQ", "euler": "Euler"}
 REWARD_COLOURS = {"dq": "tab:blue", "euler": "tab:orange"}
 REWARD_FORM_LABELS = {"eq9": "Eq. 9", "progress": "progress"}
-ENCODER_SIGNALS = ("critic", "aux", "state")
+ENCODER_SIGNALS = ("critic", "aux", "aux_only", "state")
 """What shapes the actor's view (``sac.encoder``): see :class:`SacParams`."""
 assert set(REWARD_LABELS) == set(REWARD_COLOURS) == set(REWARDS) and set(REWARD_FORM_LABELS) == set(REWARD_FORMS)
 
@@ -149,9 +149,10 @@ class SacParams:
     precision: Literal["auto", "bf16", "fp32"]
     asymmetric: bool
     torch_threads: int = dataclasses.field(metadata=_check(_positive))
-    encoder: Literal["critic", "aux", "state"]
+    encoder: Literal["critic", "aux", "aux_only", "state"]
     """``critic``: the image encoder learns from the critic loss only; ``aux``: also from an auxiliary
-    head regressing the true target pose from the image features (weight ``aux_weight``); ``state``:
+    head regressing the true target pose from the image features (weight ``aux_weight``); ``aux_only``:
+    from that head's loss alone (the critic reads the features, but its loss stops at them); ``state``:
     the actor reads the true target pose too (a state-based check, the image agent's upper bound)."""
     aux_weight: float = dataclasses.field(metadata=_check(_non_negative))
     warmup: Literal["random", "oracle"]

@@ -61,6 +61,8 @@ class ImageSAC(SAC):
             ``warmup_noise``: demonstrations in the replay buffer) or ``"policy"`` (the current actor,
             sampled: fine-tuning fills the buffer with its own behaviour before updating).
         overlap: collect the next rollout while this one's updates run (see the module docstring).
+        critic_trains_encoder: the critic loss reaches the encoder (False: the critic reads detached features,
+            and only the aux head's loss trains the encoder; ``sac.encoder: aux_only``).
         bf16_buffer_images: store the replay buffer's images as bf16 (True), uint8 (False), or where the
             encoder computes in bf16 on the CPU (None: :func:`bf16_buffer_images`); the updates are the same.
 
@@ -80,6 +82,7 @@ class ImageSAC(SAC):
         warmup_noise: float = 0.3,
         overlap: bool = False,
         bf16_buffer_images: bool | None = None,
+        critic_trains_encoder: bool = True,
         **kwargs: Any,
     ):
         if warmup not in WARMUPS:
@@ -93,6 +96,7 @@ class ImageSAC(SAC):
         self._warmup_rng = np.random.default_rng(kwargs.get("seed"))
         self.augment_pad = augment_pad
         self.bf16_buffer_images = bf16_buffer_images
+        self.critic_trains_encoder = critic_trains_encoder
         super().__init__(policy, env, *args, **kwargs)  # type: ignore[arg-type]
 
     def _sample_action(self, learning_starts: int, action_noise=None, n_envs: int = 1):
@@ -240,7 +244,9 @@ class ImageSAC(SAC):
                 next_q = next_q - ent_coef * next_log_prob.reshape(-1, 1)
                 target_q = data.rewards + (1 - data.dones) * discounts * next_q
 
-            current_q = self.critic(self.policy.critic_input(features, obs), data.actions)
+            # aux_only: the asymmetric critic has the true target; its loss would only pull the features around.
+            critic_features = features if getattr(self, "critic_trains_encoder", True) else features.detach()
+            current_q = self.critic(self.policy.critic_input(critic_features, obs), data.actions)
             critic_loss = 0.5 * sum(F.mse_loss(q, target_q) for q in current_q)
             assert isinstance(critic_loss, th.Tensor)
             critic_losses.append(critic_loss.item())
@@ -390,7 +396,7 @@ def make_agent(
             "encoder_strides": tuple(encoder_strides),
             "encoder_kernel_sizes": tuple(encoder_kernel_sizes),
             "actor_sees_target": sac.encoder == "state",
-            "aux_target": sac.encoder == "aux",
+            "aux_target": sac.encoder in ("aux", "aux_only"),
         },
         augment_pad=pad,
         ent_coef=f"auto_{sac.initial_ent_coef}",
@@ -399,6 +405,7 @@ def make_agent(
         warmup_noise=sac.warmup_noise,
         overlap=sac.overlap,
         bf16_buffer_images=buffer_bf16_images,
+        critic_trains_encoder=sac.encoder != "aux_only",
         tensorboard_log=tensorboard_log,
         verbose=verbose,
         seed=seed,

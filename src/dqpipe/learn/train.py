@@ -359,7 +359,7 @@ def training_env(params: Params, object_ids, scene_dir: Path, objects_manifest: 
 def needs_target(sac) -> bool:
     """Whether the env must give the privileged target pose: for an asymmetric critic, the aux head or
     the state-based check."""
-    return sac.asymmetric or sac.encoder in ("aux", "state")
+    return sac.asymmetric or sac.encoder in ("aux", "aux_only", "state")
 
 
 def pretrained_inputs(pretrain_dir: Path, keep_replay_buffer: bool) -> tuple[Path, Path | None]:
