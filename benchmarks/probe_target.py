@@ -14,6 +14,10 @@ will make it; if far below, the signal is lost in the RL training. Run from the 
 `dvc repro scene` (one torch thread; collection ≈ 50 ms per frame, an update ≈ 60 ms):
     python benchmarks/probe_target.py [--episodes 150] [--test-episodes 40] [--updates 3000]
     python benchmarks/probe_target.py --cameras wrist      # zero the other cameras' channels
+    python benchmarks/probe_target.py --model runs/NAME/models/finetune/best_model.zip   # a trained agent's head
+
+With ``--model`` nothing is trained: the agent's own aux head (``sac.encoder`` aux or aux_only) is measured on
+the same held-out frames, beside the mean target, so the RL-trained estimate can be set against the bound.
 """
 
 import argparse
@@ -109,6 +113,7 @@ def main() -> None:
     parser.add_argument("--features-dim", type=int, default=None, help="default: params.yaml's sac.features_dim")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--model", help="a trained agent (best_model.zip) whose aux head to measure instead")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     th.manual_seed(args.seed)
@@ -120,7 +125,9 @@ def main() -> None:
     center, half = params.scene.spawn_center_xy_m, params.scene.spawn_half_extent_m
     # Episode seeds apart from evaluate.episode_seed's list and from each other.
     started = time.perf_counter()
-    train = collect(env, episode_list(args.seed * 1000 + 11, args.episodes, ids, center, half), args.noise, rng)
+    if args.model:
+        args.episodes = 0  # only the mean target is fitted: on the same training frames' seed, fewer of them
+    train = collect(env, episode_list(args.seed * 1000 + 11, max(args.episodes, 50), ids, center, half), args.noise, rng)
     test = collect(env, episode_list(args.seed * 1000 + 12, args.test_episodes, ids, center, half), args.noise, rng)
     collect_s = time.perf_counter() - started
     max_steps = env.cfg.max_steps
@@ -135,10 +142,18 @@ def main() -> None:
         "tcp": spaces.Box(-np.inf, np.inf, (9,), np.float32),
         "target": spaces.Box(-np.inf, np.inf, (9,), np.float32),
     })
-    policy = SharedEncoderSACPolicy(
-        observation_space, spaces.Box(-1.0, 1.0, (6,), np.float32), lambda _: params.sac.learning_rate,
-        features_dim=args.features_dim or params.sac.features_dim, aux_target=True,
-    )
+    if args.model:
+        from dqpipe.learn.agent import ImageSAC
+
+        policy = ImageSAC.load(args.model, device="cpu").policy
+        if policy.aux_head is None:
+            raise SystemExit(f"{args.model} has no aux head (sac.encoder critic or state): nothing to measure")
+        args.updates = 0
+    else:
+        policy = SharedEncoderSACPolicy(
+            observation_space, spaces.Box(-1.0, 1.0, (6,), np.float32), lambda _: params.sac.learning_rate,
+            features_dim=args.features_dim or params.sac.features_dim, aux_target=True,
+        )
     images = th.as_tensor(train["images"])
     tcp, target = th.as_tensor(train["tcp"]), th.as_tensor(train["target"])
     optimizer = policy.critic.optimizer  # encoder + aux head (the Q heads get no gradient here)
@@ -158,6 +173,7 @@ def main() -> None:
     print(json.dumps({
         "frames": {"train": len(train["tcp"]), "test": len(test["tcp"])},
         "cameras": args.cameras,
+        "model": args.model,
         "updates": args.updates,
         "aux_loss_median": {f"updates_{i}_{i + 500}": round(float(np.median(losses[i:i + 500])), 4)
                             for i in range(0, args.updates, 500)},
