@@ -30,7 +30,12 @@ from gymnasium import spaces
 
 from dqpipe.config import load_params
 from dqpipe.env import ReachEnv
-from dqpipe.learn.policy import ERROR_POSITION_SCALE, IMAGES_KEY, SharedEncoderSACPolicy, random_shift
+from dqpipe.learn.policy import (
+    ERROR_POSITION_SCALE,
+    IMAGES_KEY,
+    SharedEncoderSACPolicy,
+    random_shift,
+)
 from dqpipe.sim.cameras import CAMERA_NAMES
 from dqpipe.task import episode_list
 
