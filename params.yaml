@@ -14,7 +14,7 @@ assets:
   timeout_s: 60.0
 
 objects:
-  pretrain: 002_master_chef_can      # the object of pre-training (the paper: one; a list of ids, or train: all of train)
+  pretrain: 002_master_chef_can      # the object of pre-training (the paper: one; a list of ids for several)
   train:                             # the fine-tuning subset (includes the pre-training object)
     - 002_master_chef_can
     - 003_cracker_box

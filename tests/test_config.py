@@ -36,7 +36,6 @@ def test_pretrain_objects_are_one_id_or_a_list():
     assert params_from_dict(with_change("objects.pretrain", "025_mug")).objects.pretrain == ("025_mug",)
     every = params_from_dict(with_change("objects.pretrain", list(train)))
     assert every.objects.pretrain == train
-    assert params_from_dict(with_change("objects.pretrain", "train")).objects.pretrain == train  # named once
     assert stage_settings(every, "pretrain")[0] == train
 
 

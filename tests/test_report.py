@@ -393,7 +393,6 @@ def test_run_table_has_one_row_per_run_from_its_metrics(tmp_path):
     (["025_mug"], ["025_mug", "061_foam_brick"], "025_mug"),
     (["025_mug", "011_banana"], ["025_mug", "011_banana", "061_foam_brick"], "025_mug+011_banana"),
     (["061_foam_brick", "025_mug"], ["025_mug", "061_foam_brick"], "all train"),
-    ("train", ["025_mug", "061_foam_brick"], "all train"),                       # objects.pretrain: train
 ])
 def test_run_table_names_the_pretraining_objects(pretrain, train, cell):
     from dqpipe.report.aggregate import _pretrain_objects

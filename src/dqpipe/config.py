@@ -58,8 +58,7 @@ class ObjectsParams:
     """YCB object ids: the pre-training object(s), the fine-tuning subset, the held-out set."""
 
     pretrain: tuple[str, ...] = dataclasses.field(metadata={"one_or_list": True})
-    """One id (the paper's curriculum: one object, then the subset), a list of ids, each also in ``train``, or
-    ``train``: all of ``train`` (:data:`PRETRAIN_ON_TRAIN`)."""
+    """One id (the paper's curriculum: one object, then the subset) or a list of ids; each also in ``train``."""
     train: tuple[str, ...]
     held_out: tuple[str, ...] = ()
 
@@ -300,15 +299,8 @@ def params_section(cls: type, data: dict, where: str):
     return _build(cls, data, where)
 
 
-PRETRAIN_ON_TRAIN = "train"
-"""``objects.pretrain: train`` pre-trains on every object of ``objects.train`` (named once, there)."""
-
-
 def params_from_dict(data: dict) -> Params:
     """Validate a parsed ``params.yaml`` mapping. Raises ConfigError on the first problem."""
-    objects = data.get("objects") if isinstance(data, dict) else None
-    if isinstance(objects, dict) and objects.get("pretrain") == PRETRAIN_ON_TRAIN:
-        data = {**data, "objects": {**objects, "pretrain": objects.get("train")}}
     params = _build(Params, data, "")
     _check_objects(params.objects)
     _check_evaluate(params.evaluate)

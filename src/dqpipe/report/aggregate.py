@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from dqpipe.config import PRETRAIN_ON_TRAIN, REWARD_LABELS
+from dqpipe.config import REWARD_LABELS
 from dqpipe.errors import AssetError, DqpipeError
 from dqpipe.io import atomic_dir, write_json_atomic
 from dqpipe.report.configurations import group_runs
@@ -181,8 +181,6 @@ RUN_TABLE_COLUMNS = (
 def _pretrain_objects(objects: Mapping) -> str:
     """``objects.pretrain`` of a run's params.yaml in one cell: the id, ``+``-joined ids, or ``all train``."""
     pretrain = objects["pretrain"]
-    if pretrain == PRETRAIN_ON_TRAIN:
-        return "all train"
     ids = [pretrain] if isinstance(pretrain, str) else list(pretrain)
     if len(ids) > 1 and sorted(ids) == sorted(objects.get("train", [])):
         return "all train"
