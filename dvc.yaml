@@ -245,6 +245,7 @@ stages:
       - src/dqpipe/report/__init__.py
       - src/dqpipe/report/aggregate.py
       - src/dqpipe/report/cli.py
+      - src/dqpipe/report/configurations.py
       - src/dqpipe/report/figures.py
       - src/dqpipe/report/inputs.py
       - src/dqpipe/report/markdown.py
