@@ -156,7 +156,7 @@ def build_aggregate(runs: Sequence[RunMetrics], out_dir: Path, *, smoothing_wind
                                      window=smoothing_window, band=band)
                 drawn["training_reward"] = names["training_reward"]
             groups.append({"label": group.label, "reward_form": group.reward_form,
-                           "differences": {k: v for k, v in group.differences.items()},
+                           "differences": dict(group.differences),
                            "runs": group.runs, "train": table, "held_out": aggregate_table_iii(group.runs, "held_out"),
                            "comparison": compare_rewards(group.runs, "train"),
                            "comparison_held_out": compare_rewards(group.runs, "held_out"), "figures": drawn})

@@ -13,7 +13,7 @@ from matplotlib.figure import Figure
 from dqpipe.config import REWARD_COLOURS, REWARD_LABELS
 from dqpipe.report.inputs import ERROR_METRICS, POLICY_LABELS, TRAINING_STAGES, TrainingCurve
 from dqpipe.report.paper import PAPER_GRASP_SUCCESS, PAPER_TABLE_III
-from dqpipe.report.statistics import band_over_seeds, smoothed_curve, wilson_interval
+from dqpipe.report.statistics import band_over_seeds, seed_interval, smoothed_curve, wilson_interval
 
 FIGURES = {
     "training_reward": "training_reward.png",
@@ -177,8 +177,6 @@ def plot_grasp_per_object_over_seeds(runs_by_reward: Mapping[str, Sequence], pat
     run's rate; its error bar the 95 % t-interval over runs (clipped to [0, 1]), or with one run the Wilson
     interval over its episodes. The oracle does not learn: its bar is the mean over every run.
     """
-    from dqpipe.report.statistics import seed_interval
-
     splits = [("trained objects", "train")]
     if any(r.eval.get("held_out") for runs in runs_by_reward.values() for r in runs):
         splits.append(("held-out objects", "held_out"))
