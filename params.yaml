@@ -96,6 +96,7 @@ sac:
   torch_threads: 2
   encoder: critic                    # critic (encoder trained by the critic loss) | aux (+ target-pose head) | aux_only (by that head alone) | state (actor sees the target)
   aux_weight: 1.0                    # weight of the aux head's loss beside the critic loss
+  aux_frame: base                    # the aux head estimates the target in the base frame | tcp (relative to the TCP, then composed)
   warmup: random                     # the first learning_starts steps: random actions | oracle (noisy demonstrations)
   warmup_noise: 0.1                  # std of the oracle warm-up's action noise (at 0.3 the demos never descend: 97 mm final error)
   initial_ent_coef: 1.0              # SAC's α at the start, then auto-tuned (SB3's default: 1)

@@ -14,6 +14,7 @@ will make it; if far below, the signal is lost in the RL training. Run from the 
 `dvc repro scene` (one torch thread; collection ≈ 50 ms per frame, an update ≈ 60 ms):
     python benchmarks/probe_target.py [--episodes 150] [--test-episodes 40] [--updates 3000]
     python benchmarks/probe_target.py --cameras wrist      # zero the other cameras' channels
+    python benchmarks/probe_target.py --aux-frame tcp      # the head estimates the target in the TCP's frame
     python benchmarks/probe_target.py --model runs/NAME/models/finetune/best_model.zip   # a trained agent's head
 
 With ``--model`` nothing is trained: the agent's own aux head (``sac.encoder`` aux or aux_only) is measured on
@@ -116,6 +117,8 @@ def main() -> None:
     parser.add_argument("--cameras", nargs="+", default=list(CAMERA_NAMES), choices=CAMERA_NAMES,
                         help="cameras the encoder sees; the others' channels are zeroed")
     parser.add_argument("--features-dim", type=int, default=None, help="default: params.yaml's sac.features_dim")
+    parser.add_argument("--aux-frame", choices=("base", "tcp"), default=None,
+                        help="the frame the head estimates the target in; default: params.yaml's sac.aux_frame")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--model", help="a trained agent (best_model.zip) whose aux head to measure instead")
@@ -158,6 +161,7 @@ def main() -> None:
         policy = SharedEncoderSACPolicy(
             observation_space, spaces.Box(-1.0, 1.0, (6,), np.float32), lambda _: params.sac.learning_rate,
             features_dim=args.features_dim or params.sac.features_dim, aux_target=True,
+            aux_frame=args.aux_frame or params.sac.aux_frame,
         )
     images = th.as_tensor(train["images"])
     tcp, target = th.as_tensor(train["tcp"]), th.as_tensor(train["target"])
@@ -179,6 +183,7 @@ def main() -> None:
         "frames": {"train": len(train["tcp"]), "test": len(test["tcp"])},
         "cameras": args.cameras,
         "model": args.model,
+        "aux_frame": policy.aux_frame,
         "updates": args.updates,
         "aux_loss_median": {f"updates_{i}_{i + 500}": round(float(np.median(losses[i:i + 500])), 4)
                             for i in range(0, args.updates, 500)},

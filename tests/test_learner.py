@@ -15,12 +15,14 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from stable_baselines3.common.buffers import DictReplayBuffer
 
 from dqpipe.config import load_params
 from dqpipe.errors import ConfigError
 from dqpipe.learn.agent import ImageSAC, make_agent
-from dqpipe.learn.policy import SharedEncoderSACPolicy, random_shift
+from dqpipe.learn.policy import SharedEncoderSACPolicy, pose_from_frame, pose_in_frame, random_shift
 from dqpipe.learn.buffer import CompactDictReplayBuffer, check_buffer_fits
 from dqpipe.learn.encoder import ImageEncoder
 
@@ -472,6 +474,87 @@ def test_aux_head_learns_to_locate_the_target_and_feeds_the_actor():
     features = policy.encode(obs["images"])
     th.testing.assert_close(policy.actor_input(features, obs)[:, -7:], policy.aux_estimate(features, obs))
     assert policy.aux_head.in_features == policy.features_dim
+
+
+def _yaw_poses(position: th.Tensor, yaw: th.Tensor) -> th.Tensor:
+    """(N, 9) pose features: ``position`` (N, 3) and the first two rotation columns of a tool pointing down
+    (z axis along −z of the base) turned by ``yaw`` (N,) about the vertical."""
+    c, s, zero = th.cos(yaw), th.sin(yaw), th.zeros_like(yaw)
+    return th.cat([position, th.stack([c, s, zero], 1), th.stack([s, -c, zero], 1)], dim=1)
+
+
+def _random_rotation_poses(values: list[float]) -> th.Tensor:
+    """A (N, 9) batch of proper poses from 7 floats each: position, then a (unnormalised) quaternion."""
+    v = th.tensor(values, dtype=th.float64).reshape(-1, 7)
+    q = v[:, 3:] / v[:, 3:].norm(dim=1, keepdim=True).clamp_min(1e-6)
+    w, x, y, z = q.unbind(1)
+    col0 = th.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)], 1)
+    col1 = th.stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)], 1)
+    return th.cat([v[:, :3], col0, col1], dim=1)
+
+
+_floats = st.floats(-2.0, 2.0, allow_nan=False)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(_floats, min_size=14, max_size=14).filter(
+    lambda v: min(sum(x * x for x in v[3:7]), sum(x * x for x in v[10:14])) > 0.05))  # quaternions with a direction
+def test_pose_in_frame_and_back_is_the_identity_and_composes_rotations(values):
+    pose, frame = _random_rotation_poses(values).unbind(0)
+    pose, frame = pose[None], frame[None]
+    relative = pose_in_frame(pose, frame)
+    th.testing.assert_close(pose_from_frame(relative, frame), pose)
+
+    def rotation(p: th.Tensor) -> th.Tensor:
+        return th.stack([p[0, 3:6], p[0, 6:9], th.linalg.cross(p[0, 3:6], p[0, 6:9])], 1)
+
+    th.testing.assert_close(rotation(relative), rotation(frame).T @ rotation(pose))  # R_rel = R_fᵀ R
+    th.testing.assert_close(relative[0, :3], rotation(frame).T @ (pose[0, :3] - frame[0, :3]))
+    identity = pose_in_frame(frame, frame)[0]
+    th.testing.assert_close(identity, th.tensor([0, 0, 0, 1, 0, 0, 0, 1, 0], dtype=th.float64))
+
+
+def test_aux_head_in_the_tcp_frame_learns_a_yaw_seen_relative_to_the_tool():
+    """Images that show only the target's yaw relative to the TCP (as the wrist camera does) and a TCP at any
+    yaw: estimated in the TCP frame and composed with the TCP pose, the target's rotation is learned; in
+    the base frame it cannot be (the features do not hold the TCP's yaw): its error stays above the variance."""
+    space = spaces.Dict({"images": spaces.Box(0, 255, IMG, np.uint8),
+                         "tcp": spaces.Box(-np.inf, np.inf, (9,), np.float32),
+                         "target": spaces.Box(-np.inf, np.inf, (9,), np.float32)})
+    generator = th.Generator().manual_seed(0)
+
+    def batch(n: int) -> dict[str, th.Tensor]:
+        tcp_yaw, relative_yaw = (th.rand(n, generator=generator) * 2 - 1) * th.pi, th.rand(n, generator=generator) - 0.5
+        position = th.tensor([0.0, -0.5, 0.3]).expand(n, 3)
+        images = th.randint(0, 40, (n, *IMG), generator=generator, dtype=th.uint8)
+        images[:, :, :12] += (100 + 80 * th.cos(4 * relative_yaw)).to(th.uint8)[:, None, None, None]
+        images[:, :, 12:] += (100 + 80 * th.sin(4 * relative_yaw)).to(th.uint8)[:, None, None, None]
+        return {"images": images, "tcp": _yaw_poses(position, tcp_yaw),
+                "target": _yaw_poses(position, tcp_yaw + relative_yaw)}
+
+    residual = {}
+    for frame in ("base", "tcp"):
+        th.manual_seed(0)
+        policy = SharedEncoderSACPolicy(space, spaces.Box(-1, 1, (3,), np.float32), lambda _: 1e-3,
+                                        features_dim=16, aux_target=True, aux_frame=frame)
+        for _ in range(300):
+            obs = batch(64)
+            loss = policy.aux_loss(policy.encode(obs["images"]), obs)
+            policy.critic.optimizer.zero_grad()
+            loss.backward()
+            policy.critic.optimizer.step()
+        obs = batch(256)
+        with th.no_grad():
+            error = policy.aux_estimate(policy.encode(obs["images"]), obs) - policy.target_error(obs)
+        truth = policy.target_error(obs)
+        residual[frame] = (error[:, 3:].pow(2).sum() / (truth[:, 3:] - truth[:, 3:].mean(0)).pow(2).sum()).item()
+    assert residual["tcp"] < 0.2 and residual["base"] > 0.8, residual
+
+
+def test_aux_frame_tcp_needs_nine_d_poses():
+    with pytest.raises(ValueError, match="9-D poses"):
+        SharedEncoderSACPolicy(PointReachEnv().observation_space, spaces.Box(-1, 1, (3,), np.float32),
+                               lambda _: 1e-3, aux_target=True, aux_frame="tcp")
 
 
 def test_aux_only_encoder_learns_from_the_aux_head_alone():

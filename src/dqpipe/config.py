@@ -155,6 +155,9 @@ class SacParams:
     from that head's loss alone (the critic reads the features, but its loss stops at them); ``state``:
     the actor reads the true target pose too (a state-based check, the image agent's upper bound)."""
     aux_weight: float = dataclasses.field(metadata=_check(_non_negative))
+    aux_frame: Literal["base", "tcp"]
+    """The frame the aux head estimates the target in: ``base`` (the robot base frame) or ``tcp`` (the TCP's
+    frame, composed with the known TCP pose: the wrist camera sees the target relative to the gripper)."""
     warmup: Literal["random", "oracle"]
     """The behaviour policy of the first ``learning_starts`` steps: uniform random actions, or the
     scripted oracle with Gaussian noise of std ``warmup_noise`` (demonstrations in the replay buffer)."""

@@ -397,6 +397,7 @@ def make_agent(
             "encoder_kernel_sizes": tuple(encoder_kernel_sizes),
             "actor_sees_target": sac.encoder == "state",
             "aux_target": sac.encoder in ("aux", "aux_only"),
+            "aux_frame": sac.aux_frame,
         },
         augment_pad=pad,
         ent_coef=f"auto_{sac.initial_ent_coef}",

@@ -39,6 +39,31 @@ IMAGES_KEY = "images"
 PRIVILEGED_KEYS = ("target",)
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SB3's SAC bounds
 ERROR_POSITION_SCALE = 10.0  # target-minus-TCP position in decimetres: it then spreads like the rotation columns' differences
+AUX_FRAMES = ("base", "tcp")
+POSE_DIM = 9  # position and the first two rotation columns: the form that aux_frame "tcp" composes
+
+
+def _rotation(pose: th.Tensor) -> th.Tensor:
+    """(N, 9) pose features → (N, 3, 3) rotation: the two columns given and their cross product."""
+    x, y = pose[:, 3:6], pose[:, 6:9]
+    return th.stack([x, y, th.linalg.cross(x, y)], dim=2)
+
+
+def pose_in_frame(pose: th.Tensor, frame: th.Tensor) -> th.Tensor:
+    """(N, 9) pose features (any length unit) expressed in the frame of the (N, 9) ``frame`` pose, both
+    given in the same (base) frame: position R_fᵀ(p − p_f) and rotation columns R_fᵀ·c."""
+    rotation_t = _rotation(frame).transpose(1, 2)
+    parts = (pose[:, :3] - frame[:, :3], pose[:, 3:6], pose[:, 6:9])
+    return th.cat([th.einsum("nij,nj->ni", rotation_t, part) for part in parts], dim=1)
+
+
+def pose_from_frame(relative: th.Tensor, frame: th.Tensor) -> th.Tensor:
+    """Inverse of :func:`pose_in_frame`: (N, 9) pose features given in ``frame``'s frame → in the base frame
+    (p_f + R_f·p, R_f·c). Linear in ``relative``, which need not be a rotation (a regression's estimate)."""
+    rotation = _rotation(frame)
+    parts = [th.einsum("nij,nj->ni", rotation, relative[:, i:i + 3]) for i in (0, 3, 6)]
+    parts[0] = parts[0] + frame[:, :3]
+    return th.cat(parts, dim=1)
 
 
 @functools.lru_cache(maxsize=None)
@@ -136,6 +161,8 @@ class SharedEncoderSACPolicy(BasePolicy):
             target relative to the TCP (``target_error``); its loss trains the encoder beside the critic's, so the features must
             locate the object (Pinto et al. 2017's state-predicting bottleneck), and the actor reads its
             estimate. Only the loss reads the true target: at test time the estimate comes from the images.
+        aux_frame: the frame the aux head estimates the target in, ``"base"`` or ``"tcp"`` (then composed
+            with the known TCP pose; needs 9-D poses).
     """
 
     def __init__(
@@ -157,6 +184,7 @@ class SharedEncoderSACPolicy(BasePolicy):
         encoder_kernel_sizes: Sequence[int] = DEFAULT_KERNEL_SIZES,
         actor_sees_target: bool = False,
         aux_target: bool = False,
+        aux_frame: str = "base",
     ):
         if use_sde:
             raise ValueError("SharedEncoderSACPolicy does not support gSDE (use_sde=True)")
@@ -188,6 +216,11 @@ class SharedEncoderSACPolicy(BasePolicy):
             if observation_space.spaces["tcp"].shape != observation_space.spaces["target"].shape:
                 raise ValueError("the 'tcp' and 'target' keys must have the same shape (the policy uses their difference)")
         self.actor_sees_target, self.aux_target = actor_sees_target, aux_target
+        if aux_frame not in AUX_FRAMES:
+            raise ValueError(f"aux_frame must be one of {AUX_FRAMES}, got {aux_frame!r}")
+        if aux_target and aux_frame == "tcp" and observation_space.spaces["target"].shape != (POSE_DIM,):
+            raise ValueError(f"aux_frame 'tcp' needs {POSE_DIM}-D poses (position, two rotation columns)")
+        self.aux_frame = aux_frame
         self.actor_keys = [k for k in vector_keys if k not in PRIVILEGED_KEYS]
         self.critic_keys = self.actor_keys + (privileged if asymmetric else [])
 
@@ -248,6 +281,7 @@ class SharedEncoderSACPolicy(BasePolicy):
             n_critics=self.n_critics,
             actor_sees_target=self.actor_sees_target,
             aux_target=self.aux_target,
+            aux_frame=self.aux_frame,
             optimizer_class=self.optimizer_class,
             optimizer_kwargs=self.optimizer_kwargs,
             lr_schedule=self._dummy_schedule,  # type: ignore[attr-defined]
@@ -289,18 +323,30 @@ class SharedEncoderSACPolicy(BasePolicy):
             inputs.append(self.target_error(obs))
         return th.cat(inputs, dim=1)
 
+    def aux_head_target(self, obs: dict[str, th.Tensor]) -> th.Tensor:
+        """What the aux head regresses (about its running mean): the target pose scaled as
+        :meth:`scaled_pose`, in the base frame or, for ``aux_frame`` "tcp", in the TCP's frame."""
+        target = self.scaled_pose(obs["target"])
+        return pose_in_frame(target, self.scaled_pose(obs["tcp"])) if self.aux_frame == "tcp" else target
+
     def aux_estimate(self, features: th.Tensor, obs: dict[str, th.Tensor]) -> th.Tensor:
-        """Estimate of :meth:`target_error`: the aux head's target pose (from the image features, scaled as
-        :meth:`scaled_pose`, about the running mean of the targets) minus the TCP pose."""
-        return self.aux_head(features) + self.aux_target_mean - self.scaled_pose(obs["tcp"])
+        """Estimate of :meth:`target_error`: the aux head's target pose (from the image features, about the
+        running mean of :meth:`aux_head_target`; for ``aux_frame`` "tcp" composed with the known TCP pose)
+        minus the TCP pose."""
+        tcp = self.scaled_pose(obs["tcp"])
+        estimate = self.aux_head(features) + self.aux_target_mean
+        if self.aux_frame == "tcp":
+            estimate = pose_from_frame(estimate, tcp)
+        return estimate - tcp
 
     def aux_loss(self, features: th.Tensor, obs: dict[str, th.Tensor]) -> th.Tensor:
-        """MSE of :meth:`aux_estimate` against the true :meth:`target_error`; updates the running mean of
-        the targets (the plain mean of the first 100 batches, then an exponential one with rate 0.01)."""
+        """MSE of :meth:`aux_estimate` against the true :meth:`target_error` (in the base frame: a rotation
+        keeps the squared error, so it is the TCP-frame error too); updates the running mean of
+        :meth:`aux_head_target` (the plain mean of the first 100 batches, then an exponential one, rate 0.01)."""
         with th.no_grad():
             self.aux_target_count += 1
             rate = max(0.01, 1.0 / float(self.aux_target_count))
-            self.aux_target_mean.lerp_(self.scaled_pose(obs["target"]).mean(0), rate)
+            self.aux_target_mean.lerp_(self.aux_head_target(obs).mean(0), rate)
         return F.mse_loss(self.aux_estimate(features, obs), self.target_error(obs))
 
     def forward(self, obs: dict[str, th.Tensor], deterministic: bool = False) -> th.Tensor:
