@@ -15,10 +15,15 @@ will make it; if far below, the signal is lost in the RL training. Run from the 
     python benchmarks/probe_target.py [--episodes 150] [--test-episodes 40] [--updates 3000]
     python benchmarks/probe_target.py --cameras wrist      # zero the other cameras' channels
     python benchmarks/probe_target.py --aux-frame tcp      # the head estimates the target in the TCP's frame
+    python benchmarks/probe_target.py --yaw-offset 1.57    # the gripper's yaw decorrelated from the target's
     python benchmarks/probe_target.py --model runs/NAME/models/finetune/best_model.zip   # a trained agent's head
+    python benchmarks/probe_target.py --model M --rollouts agent --replay-buffer runs/NAME/models/finetune/checkpoint/replay_buffer.pkl
 
 With ``--model`` nothing is trained: the agent's own aux head (``sac.encoder`` aux or aux_only) is measured on
 the same held-out frames, beside the mean target, so the RL-trained estimate can be set against the bound.
+With ``--rollouts agent`` those frames come from the agent's own deterministic episodes instead, and the TCP's
+error on them (``tcp_test``) shows whether the agent ends short of a target its head has located (control)
+or where its head puts the target (perception).
 """
 
 import argparse
@@ -26,6 +31,7 @@ import json
 import time
 
 import numpy as np
+import pybullet
 import torch as th
 from gymnasium import spaces
 
@@ -43,18 +49,27 @@ from dqpipe.task import episode_list
 PHASES = {"first_frame": lambda t, n: t == 0, "last_10_frames": lambda t, n: t >= n - 10, "all_frames": lambda t, n: True}
 
 
-def collect(env: ReachEnv, specs, noise: float, rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """Every frame of noisy-oracle episodes: images, TCP and target features, step index, object index."""
+def collect(env: ReachEnv, specs, noise: float, rng: np.random.Generator, agent=None,
+            yaw_offset_rad: float = 0.0) -> dict[str, np.ndarray]:
+    """Every frame of noisy-oracle episodes (or, given ``agent``, of its own deterministic episodes): images,
+    TCP and target features, step index, object index. With ``yaw_offset_rad`` the oracle of each episode
+    aims at the target turned about the vertical by its own offset, uniform in ±``yaw_offset_rad``: the
+    gripper's yaw then no longer gives the target's away."""
     frames: dict[str, list] = {"images": [], "tcp": [], "target": [], "step": [], "object": []}
     for spec in specs:
         observation, _ = env.reset(options={"episode": spec})
+        offset = pybullet.getQuaternionFromEuler([0.0, 0.0, rng.uniform(-yaw_offset_rad, yaw_offset_rad)])
+        goal_quat = pybullet.multiplyTransforms([0, 0, 0], offset, [0, 0, 0], env.target_quat_xyzw)[1]
         for t in range(env.cfg.max_steps):
             frames["images"].append(observation["images"])
             frames["tcp"].append(observation["tcp"])
             frames["target"].append(observation["target"])
             frames["step"].append(t)
             frames["object"].append(env.object_ids.index(spec.object_id))
-            action = env.oracle_action() + rng.normal(0.0, noise, env.action_space.shape)
+            if agent is not None:
+                action = agent.predict(observation, deterministic=True)[0]
+            else:
+                action = env.oracle_action(goal_quat_xyzw=np.asarray(goal_quat)) + rng.normal(0.0, noise, env.action_space.shape)
             observation, *_ = env.step(np.clip(action, -1.0, 1.0).astype(np.float32))
     return {k: np.stack(v) for k, v in frames.items()}
 
@@ -92,6 +107,7 @@ def estimate_targets(policy: SharedEncoderSACPolicy, data: dict[str, np.ndarray]
 
 
 def summary(estimate: np.ndarray, data: dict[str, np.ndarray], max_steps: int, object_ids) -> dict:
+    """Mean error (mm / rad) of ``estimate`` against the true target, by episode phase and per object."""
     linear, angle = pose_errors(estimate, data["target"].astype(np.float64))
     result = {}
     for phase, keep in PHASES.items():
@@ -104,6 +120,43 @@ def summary(estimate: np.ndarray, data: dict[str, np.ndarray], max_steps: int, o
                     "angle_error_rad": round(float(np.mean(angle[last & (data["object"] == i)])), 3)}
         for i, object_id in enumerate(object_ids) if np.any(last & (data["object"] == i))
     }
+    return result
+
+
+DISTANCE_BINS_M = ((0.0, 0.05), (0.05, 0.15), (0.15, np.inf))
+
+
+def replay_buffer_frames(path: str, count: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """A random sample of ``count`` stored observations of a run's replay buffer (the frames its head was
+    trained on), as (N, C, H, W) images and (N, 9) TCP and target features."""
+    import pickle
+
+    with open(path, "rb") as file:
+        buffer = pickle.load(file)
+    stored = buffer.buffer_size if buffer.full else buffer.pos
+    index = np.sort(rng.choice(stored, min(count, stored), replace=False))
+    observations = buffer.observations
+    return {
+        IMAGES_KEY: np.ascontiguousarray(np.asarray(observations[IMAGES_KEY][index]).transpose(0, 3, 1, 2)),  # stored NHWC
+        "tcp": np.asarray(observations["tcp"][index]).reshape(len(index), -1),
+        "target": np.asarray(observations["target"][index]).reshape(len(index), -1),
+    }
+
+
+def by_distance(estimate: np.ndarray, data: dict[str, np.ndarray]) -> dict:
+    """Mean error (mm / rad) of ``estimate`` and of the TCP itself, by the TCP's distance to the target."""
+    linear, angle = pose_errors(estimate, data["target"].astype(np.float64))
+    tcp_linear, tcp_angle = pose_errors(data["tcp"].astype(np.float64), data["target"].astype(np.float64))
+    result = {}
+    for low, high in DISTANCE_BINS_M:
+        mask = (tcp_linear >= low) & (tcp_linear < high)
+        if mask.any():
+            result[f"tcp_{low:.2f}_to_{high:.2f}_m"] = {
+                "frames": int(mask.sum()),
+                "linear_error_mm": round(1000 * float(np.mean(linear[mask])), 1),
+                "angle_error_rad": round(float(np.mean(angle[mask])), 3),
+                "tcp_linear_error_mm": round(1000 * float(np.mean(tcp_linear[mask])), 1),
+                "tcp_angle_error_rad": round(float(np.mean(tcp_angle[mask])), 3)}
     return result
 
 
@@ -122,8 +175,18 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--model", help="a trained agent (best_model.zip) whose aux head to measure instead")
+    parser.add_argument("--replay-buffer", metavar="PKL",
+                        help="with --model: also measure its head on 3 000 frames of this replay buffer (its "
+                             "checkpoint's replay_buffer.pkl: the frames it trained on), by TCP distance")
+    parser.add_argument("--yaw-offset", type=float, default=0.0, metavar="RAD",
+                        help="each oracle episode aims at the target turned by a yaw offset uniform in ±RAD")
+    parser.add_argument("--rollouts", choices=("oracle", "agent"), default="oracle",
+                        help="whose episodes give the held-out frames: the noisy oracle's or (with --model) the "
+                             "agent's own; the TCP's own error on them is reported beside the head's")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
+    if (args.rollouts == "agent" or args.replay_buffer) and not args.model:
+        parser.error("--rollouts agent and --replay-buffer need --model")
     th.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     params = load_params()
@@ -133,10 +196,18 @@ def main() -> None:
     center, half = params.scene.spawn_center_xy_m, params.scene.spawn_half_extent_m
     # Episode seeds apart from evaluate.episode_seed's list and from each other.
     started = time.perf_counter()
+    agent = None
     if args.model:
+        from dqpipe.learn.agent import ImageSAC
+
+        agent = ImageSAC.load(args.model, device="cpu")
+        if agent.policy.aux_head is None:
+            raise SystemExit(f"{args.model} has no aux head (sac.encoder critic or state): nothing to measure")
         args.episodes = 0  # only the mean target is fitted: on the same training frames' seed, fewer of them
-    train = collect(env, episode_list(args.seed * 1000 + 11, max(args.episodes, 50), ids, center, half), args.noise, rng)
-    test = collect(env, episode_list(args.seed * 1000 + 12, args.test_episodes, ids, center, half), args.noise, rng)
+    train = collect(env, episode_list(args.seed * 1000 + 11, max(args.episodes, 50), ids, center, half), args.noise, rng,
+                    yaw_offset_rad=args.yaw_offset)
+    test = collect(env, episode_list(args.seed * 1000 + 12, args.test_episodes, ids, center, half), args.noise, rng,
+                   agent=agent if args.rollouts == "agent" else None, yaw_offset_rad=args.yaw_offset)
     collect_s = time.perf_counter() - started
     max_steps = env.cfg.max_steps
     env.close()
@@ -150,12 +221,8 @@ def main() -> None:
         "tcp": spaces.Box(-np.inf, np.inf, (9,), np.float32),
         "target": spaces.Box(-np.inf, np.inf, (9,), np.float32),
     })
-    if args.model:
-        from dqpipe.learn.agent import ImageSAC
-
-        policy = ImageSAC.load(args.model, device="cpu").policy
-        if policy.aux_head is None:
-            raise SystemExit(f"{args.model} has no aux head (sac.encoder critic or state): nothing to measure")
+    if agent is not None:
+        policy = agent.policy
         args.updates = 0
     else:
         policy = SharedEncoderSACPolicy(
@@ -179,10 +246,17 @@ def main() -> None:
     train_s = time.perf_counter() - started
 
     blind = np.tile(train["target"].astype(np.float64).mean(0), (len(test["tcp"]), 1))
+    extra = {}
+    if args.replay_buffer:
+        stored = replay_buffer_frames(args.replay_buffer, 3000, rng)
+        extra["replay_buffer_by_distance"] = by_distance(estimate_targets(policy, stored), stored)
+        extra["test_by_distance"] = by_distance(estimate_targets(policy, test), test)
     print(json.dumps({
         "frames": {"train": len(train["tcp"]), "test": len(test["tcp"])},
         "cameras": args.cameras,
         "model": args.model,
+        "rollouts": args.rollouts,
+        "yaw_offset_rad": args.yaw_offset,
         "aux_frame": policy.aux_frame,
         "updates": args.updates,
         "aux_loss_median": {f"updates_{i}_{i + 500}": round(float(np.median(losses[i:i + 500])), 4)
@@ -190,6 +264,8 @@ def main() -> None:
         "encoder_test": summary(estimate_targets(policy, test), test, max_steps, ids),
         "encoder_train": summary(estimate_targets(policy, train), train, max_steps, ids)["all_frames"],
         "mean_target_test": summary(blind, test, max_steps, ids),
+        "tcp_test": summary(test["tcp"].astype(np.float64), test, max_steps, ids),  # where the tool itself was
+        **extra,
         "seconds": {"collect": round(collect_s), "train": round(train_s)},
     }, indent=2))
 
