@@ -169,7 +169,7 @@ def build_aggregate(runs: Sequence[RunMetrics], out_dir: Path, *, smoothing_wind
 
 
 RUN_TABLE_COLUMNS = (
-    "run", "reward", "reward_form", "encoder", "seed", "steps",
+    "run", "reward", "reward_form", "encoder", "aux_frame", "seed", "steps",
     "pretrain_object", "finetune_keeps_buffer", "gamma", "error_cost",
     "linear_error_m", "angle_error_rad", "success_20mm", "grasp_success",
     "blind_linear_error_m", "blind_angle_error_rad", "do_nothing_linear_error_m", "oracle_linear_error_m",
@@ -199,9 +199,11 @@ def run_table_row(run_dir: Path) -> dict:
     validation = read_validation(run_dir / "metrics", "pretrain")
     baselines, ablation = metrics.get("baselines", {}), metrics.get("ablation", {})
     shuffled = ablation.get("shuffled_images")
+    encoder = (raw.get("sac") or {}).get("encoder", "critic")
     return {
         "run": run_dir.name, "reward": raw["reward"], "reward_form": raw.get("reward_form", "eq9"),
-        "encoder": (raw.get("sac") or {}).get("encoder", "critic"), "seed": raw.get("seed"),
+        "encoder": encoder, "seed": raw.get("seed"),
+        "aux_frame": (raw.get("sac") or {}).get("aux_frame", "base") if encoder in ("aux", "aux_only") else "",
         "steps": sum(int(s["steps"]) for s in summaries),
         # The knobs the learning configurations differ in (defaults: before the param existed).
         "pretrain_object": _pretrain_objects(raw["objects"]),
