@@ -1,8 +1,8 @@
 # The learning configuration (ours, not the paper's): the progress reward form, an encoder trained by an aux
-# head that locates the target (read by the actor; the asymmetric critic reads detached features), pre-training
-# on all ten training objects, oracle demonstrations as the warm-up, one update per env step, a smaller initial
-# entropy coefficient, fine-tuning that keeps the pre-training replay buffer, and a per-step cost of the
-# remaining error (without it pre-training collapsed: see src/dqpipe/rewards.py).
+# head that locates the target in the TCP's frame (read by the actor; the asymmetric critic reads detached
+# features), pre-training on all ten training objects, oracle demonstrations as the warm-up, one update per env
+# step, a smaller initial entropy coefficient, fine-tuning that keeps the pre-training replay buffer, and a
+# per-step cost of the remaining error (without it pre-training collapsed: see src/dqpipe/rewards.py).
 # Apply after a budget profile: `python -m dqpipe.profile short learn`.
 # Every key here exists in params.yaml. Short-budget evidence for each choice: results/short-budget/table.csv.
 reward_form: progress
@@ -27,6 +27,7 @@ objects:
 sac:
   train_freq: 1
   encoder: aux_only                  # with the critic's gradient too (aux), the aux loss on ten objects stayed 3-4x higher
+  aux_frame: tcp                     # seeds 1, 2: 0.025 / 0.029 m, grasp 0.82 / 0.78 (base frame: 0.028 / 0.033 m, 0.80 / 0.64)
   warmup: oracle
   initial_ent_coef: 0.1
 finetune:

@@ -68,5 +68,6 @@ def test_profiles_stack_and_one_set_takes_several_assignments(params_copy):
                  "--set", "seed=3", "reward=euler"]) == 0
     params = load_params(params_copy)
     assert params.pretrain.steps == 12000 and params.reward_form == "progress" and params.sac.encoder == "aux_only"
+    assert params.sac.aux_frame == "tcp"
     assert params.objects.pretrain == params.objects.train  # the learning profile pre-trains on the whole subset
     assert params.seed == 3 and params.reward == "euler"
