@@ -38,6 +38,7 @@ from gymnasium import spaces
 from dqpipe.config import load_params
 from dqpipe.env import ReachEnv
 from dqpipe.learn.policy import (
+    AUX_FRAMES,
     ERROR_POSITION_SCALE,
     IMAGES_KEY,
     SharedEncoderSACPolicy,
@@ -170,7 +171,7 @@ def main() -> None:
     parser.add_argument("--cameras", nargs="+", default=list(CAMERA_NAMES), choices=CAMERA_NAMES,
                         help="cameras the encoder sees; the others' channels are zeroed")
     parser.add_argument("--features-dim", type=int, default=None, help="default: params.yaml's sac.features_dim")
-    parser.add_argument("--aux-frame", choices=("base", "tcp"), default=None,
+    parser.add_argument("--aux-frame", choices=AUX_FRAMES, default=None,
                         help="the frame the head estimates the target in; default: params.yaml's sac.aux_frame")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--threads", type=int, default=1)

@@ -199,11 +199,12 @@ def run_table_row(run_dir: Path) -> dict:
     validation = read_validation(run_dir / "metrics", "pretrain")
     baselines, ablation = metrics.get("baselines", {}), metrics.get("ablation", {})
     shuffled = ablation.get("shuffled_images")
-    encoder = (raw.get("sac") or {}).get("encoder", "critic")
+    sac = raw.get("sac") or {}
+    encoder = sac.get("encoder", "critic")
     return {
         "run": run_dir.name, "reward": raw["reward"], "reward_form": raw.get("reward_form", "eq9"),
         "encoder": encoder, "seed": raw.get("seed"),
-        "aux_frame": (raw.get("sac") or {}).get("aux_frame", "base") if encoder in ("aux", "aux_only") else "",
+        "aux_frame": sac.get("aux_frame", "base") if encoder in ("aux", "aux_only") else "",
         "steps": sum(int(s["steps"]) for s in summaries),
         # The knobs the learning configurations differ in (defaults: before the param existed).
         "pretrain_object": _pretrain_objects(raw["objects"]),
