@@ -90,6 +90,8 @@ sac:
   tau: 0.005
   device: auto                       # auto | cpu | cuda
   features_dim: 50                   # image encoder output, shared by actor and critics
+  encoder_channels: 32               # conv filters, all cameras together (keypoints: a multiple of 3)
+  encoder_pool: flatten              # flatten (all positions into a linear layer) | keypoints (per-camera soft keypoints + covariance)
   augment: true                      # DrQ random shifts of the images
   precision: auto                    # auto (bf16 where the hardware has it) | bf16 | fp32
   asymmetric: true                   # the critics also see the true target pose (simulation only)

@@ -16,6 +16,8 @@ will make it; if far below, the signal is lost in the RL training. Run from the 
     python benchmarks/probe_target.py --cameras wrist      # zero the other cameras' channels
     python benchmarks/probe_target.py --aux-frame tcp      # the head estimates the target in the TCP's frame
     python benchmarks/probe_target.py --yaw-offset 1.57    # the gripper's yaw decorrelated from the target's
+    python benchmarks/probe_target.py --encoder-pool keypoints --encoder-channels 48   # per-camera soft keypoints
+    python benchmarks/probe_target.py --frames-cache /tmp/probe.npz ...   # collect once, compare encoders on it
     python benchmarks/probe_target.py --model runs/NAME/models/finetune/best_model.zip   # a trained agent's head
     python benchmarks/probe_target.py --model M --rollouts agent --replay-buffer runs/NAME/models/finetune/checkpoint/replay_buffer.pkl
 
@@ -29,6 +31,7 @@ or where its head puts the target (perception).
 import argparse
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 import pybullet
@@ -37,6 +40,7 @@ from gymnasium import spaces
 
 from dqpipe.config import load_params
 from dqpipe.env import ReachEnv
+from dqpipe.learn.encoder import POOLS
 from dqpipe.learn.policy import (
     AUX_FRAMES,
     ERROR_POSITION_SCALE,
@@ -171,6 +175,13 @@ def main() -> None:
     parser.add_argument("--cameras", nargs="+", default=list(CAMERA_NAMES), choices=CAMERA_NAMES,
                         help="cameras the encoder sees; the others' channels are zeroed")
     parser.add_argument("--features-dim", type=int, default=None, help="default: params.yaml's sac.features_dim")
+    parser.add_argument("--encoder-pool", choices=POOLS, default=None,
+                        help="the encoder's pool (dqpipe.learn.encoder); default: params.yaml's sac.encoder_pool")
+    parser.add_argument("--encoder-channels", type=int, default=None,
+                        help="conv filters, all cameras together; default: params.yaml's sac.encoder_channels")
+    parser.add_argument("--frames-cache", metavar="NPZ",
+                        help="load the oracle frames from this file if it was written with the same collection "
+                             "options, else collect them and write it")
     parser.add_argument("--aux-frame", choices=AUX_FRAMES, default=None,
                         help="the frame the head estimates the target in; default: params.yaml's sac.aux_frame")
     parser.add_argument("--seed", type=int, default=1)
@@ -205,10 +216,23 @@ def main() -> None:
         if agent.policy.aux_head is None:
             raise SystemExit(f"{args.model} has no aux head (sac.encoder critic or state): nothing to measure")
         args.episodes = 0  # only the mean target is fitted: on the same training frames' seed, fewer of them
-    train = collect(env, episode_list(args.seed * 1000 + 11, max(args.episodes, 50), ids, center, half), args.noise, rng,
-                    yaw_offset_rad=args.yaw_offset)
-    test = collect(env, episode_list(args.seed * 1000 + 12, args.test_episodes, ids, center, half), args.noise, rng,
-                   agent=agent if args.rollouts == "agent" else None, yaw_offset_rad=args.yaw_offset)
+    collection = [args.episodes, args.test_episodes, args.noise, args.seed, args.yaw_offset]
+    cached = None
+    if args.frames_cache and agent is None and Path(args.frames_cache).exists():
+        with np.load(args.frames_cache) as file:
+            if file["collection"].tolist() == collection:
+                cached = {split: {k[len(split) + 1:]: file[k] for k in file.files if k.startswith(split + "/")}
+                          for split in ("train", "test")}
+    if cached is not None:
+        train, test = cached["train"], cached["test"]
+    else:
+        train = collect(env, episode_list(args.seed * 1000 + 11, max(args.episodes, 50), ids, center, half), args.noise,
+                        rng, yaw_offset_rad=args.yaw_offset)
+        test = collect(env, episode_list(args.seed * 1000 + 12, args.test_episodes, ids, center, half), args.noise, rng,
+                       agent=agent if args.rollouts == "agent" else None, yaw_offset_rad=args.yaw_offset)
+        if args.frames_cache and agent is None:
+            np.savez(args.frames_cache, collection=np.array(collection),
+                     **{f"{split}/{k}": v for split, data in (("train", train), ("test", test)) for k, v in data.items()})
     collect_s = time.perf_counter() - started
     max_steps = env.cfg.max_steps
     env.close()
@@ -230,6 +254,9 @@ def main() -> None:
             observation_space, spaces.Box(-1.0, 1.0, (6,), np.float32), lambda _: params.sac.learning_rate,
             features_dim=args.features_dim or params.sac.features_dim, aux_target=True,
             aux_frame=args.aux_frame or params.sac.aux_frame,
+            encoder_channels=args.encoder_channels or params.sac.encoder_channels,
+            encoder_pool=args.encoder_pool or params.sac.encoder_pool,
+            encoder_image_groups=len(CAMERA_NAMES),
         )
     images = th.as_tensor(train["images"])
     tcp, target = th.as_tensor(train["tcp"]), th.as_tensor(train["target"])
@@ -259,6 +286,7 @@ def main() -> None:
         "rollouts": args.rollouts,
         "yaw_offset_rad": args.yaw_offset,
         "aux_frame": policy.aux_frame,
+        "encoder": {"pool": policy.encoder_pool, "channels": policy.encoder_channels},
         "updates": args.updates,
         "aux_loss_median": {f"updates_{i}_{i + 500}": round(float(np.median(losses[i:i + 500])), 4)
                             for i in range(0, args.updates, 500)},

@@ -83,6 +83,12 @@ def test_unreadable_params_file(tmp_path):
         load_params(tmp_path / "params.yaml")
 
 
+def test_encoder_pool_is_flatten_or_keypoints():
+    assert params_from_dict(with_change("sac.encoder_pool", "keypoints")).sac.encoder_pool == "keypoints"
+    with pytest.raises(ConfigError, match=r"use one of flatten, keypoints"):
+        params_from_dict(with_change("sac.encoder_pool", "mean"))
+
+
 def test_success_thresholds_must_include_the_success_radius():
     """Regression: -S evaluate.success_thresholds_m=[0.01,0.05] ran the whole evaluation, then a KeyError."""
     import yaml

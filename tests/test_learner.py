@@ -18,13 +18,19 @@ from gymnasium import spaces
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from stable_baselines3.common.buffers import DictReplayBuffer
+from torch.nn import functional as F
 
 from dqpipe.config import load_params
 from dqpipe.errors import ConfigError
 from dqpipe.learn.agent import ImageSAC, make_agent
-from dqpipe.learn.policy import SharedEncoderSACPolicy, pose_from_frame, pose_in_frame, random_shift
 from dqpipe.learn.buffer import CompactDictReplayBuffer, check_buffer_fits
-from dqpipe.learn.encoder import ImageEncoder
+from dqpipe.learn.encoder import ImageEncoder, SpatialMoments
+from dqpipe.learn.policy import (
+    SharedEncoderSACPolicy,
+    pose_from_frame,
+    pose_in_frame,
+    random_shift,
+)
 
 IMG = (6, 24, 24)
 
@@ -44,9 +50,11 @@ class PointReachEnv(gym.Env):
 
     metadata: dict = {"render_modes": []}
 
-    def __init__(self, max_steps: int = 20, step_m: float = 0.1, success_m: float = 0.1, with_target: bool = True):
+    def __init__(self, max_steps: int = 20, step_m: float = 0.1, success_m: float = 0.1, with_target: bool = True,
+                 image_shape: tuple[int, int, int] = IMG):
+        self.image_shape = image_shape
         keys = {
-            "images": spaces.Box(0, 255, IMG, np.uint8),
+            "images": spaces.Box(0, 255, image_shape, np.uint8),
             "tcp": spaces.Box(-np.inf, np.inf, (7,), np.float32),
         }
         if with_target:
@@ -63,8 +71,8 @@ class PointReachEnv(gym.Env):
 
     def _obs(self) -> dict[str, np.ndarray]:
         quat_xyzw = np.array([0, 0, 0, 1], np.float32)
-        images = self._rng.integers(0, 128, IMG, dtype=np.uint8)
-        images[:, : int(23 * self._target[0]) + 1, :] += 100
+        images = self._rng.integers(0, 128, self.image_shape, dtype=np.uint8)
+        images[:, : int((self.image_shape[1] - 1) * self._target[0]) + 1, :] += 100
         obs = {
             "images": images,
             "tcp": np.concatenate([self._point, quat_xyzw]).astype(np.float32),
@@ -200,6 +208,8 @@ def test_memory_guard_names_the_largest_buffer_that_fits():
         check_buffer_fits(env.observation_space, action_space, largest + 1, available_bytes=1024**3)
     with pytest.raises(ConfigError, match="use sac.buffer_size <="):
         _agent(env, buffer_size=10_000_000, available_bytes=1024**3)
+    with pytest.raises(ConfigError, match=r"sac.encoder_channels=32 must be a multiple of the 3 cameras .*use 33"):
+        _agent(env, encoder_pool="keypoints", encoder_channels=32)
     assert env.n_env_steps == 0  # refused before any env step
 
 
@@ -225,6 +235,73 @@ def test_encoder_gives_the_same_features_for_either_memory_order():
     assert nhwc.is_contiguous(memory_format=th.channels_last)
     for bf16 in (False, True):
         th.testing.assert_close(enc(nhwc, bf16=bf16), enc(images, bf16=bf16), rtol=0, atol=1e-6)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(-0.8, 0.8), st.floats(-0.8, 0.8), st.floats(0.0, np.pi))
+def test_spatial_moments_give_a_blob_s_position_and_orientation(x0, y0, angle):
+    """A sharp elongated blob at (x0, y0) along ``angle``: the softmax's mean is the blob's centre and its
+    covariance's main axis the blob's direction, modulo a half turn (the symmetry of a grasp)."""
+    size = 41
+    ys, xs = th.meshgrid(th.linspace(-1, 1, size), th.linspace(-1, 1, size), indexing="ij")
+    along = (xs - x0) * np.cos(angle) + (ys - y0) * np.sin(angle)
+    across = -(xs - x0) * np.sin(angle) + (ys - y0) * np.cos(angle)
+    logits = -(along / 0.15) ** 2 - (across / 0.03) ** 2  # a log-Gaussian: the softmax (temperature 1) is the blob
+    mean_x, mean_y, xx, xy, yy = SpatialMoments(1, size, size)(logits[None, None]).squeeze(0).tolist()
+    assert abs(mean_x - x0) < 0.01 and abs(mean_y - y0) < 0.01
+    main_axis = 0.5 * np.arctan2(2 * xy, xx - yy)
+    assert abs(np.angle(np.exp(2j * (main_axis - angle)))) < 0.05  # the doubled angle: a half turn is the same
+
+
+def test_keypoints_encoder_gives_each_camera_its_own_convolutions():
+    """With the keypoints pool, one camera's images change only that camera's moments (grouped convs)."""
+    th.manual_seed(0)
+    enc = ImageEncoder((6, 84, 84), features_dim=10, channels=12, pool="keypoints", image_groups=3)
+    images = th.randint(0, 256, (2, 6, 84, 84), dtype=th.uint8)
+    changed = images.clone()
+    changed[:, 2:4] = th.randint(0, 256, (2, 2, 84, 84), dtype=th.uint8)  # the second camera only
+    moments = [enc.moments(enc.convs(x.float())) for x in (images, changed)]  # (B, 5 x 12), moment-major
+    per_camera = [m.view(2, 5, 3, 4) for m in moments]
+    th.testing.assert_close(per_camera[0][:, :, [0, 2]], per_camera[1][:, :, [0, 2]])
+    assert not th.allclose(per_camera[0][:, :, 1], per_camera[1][:, :, 1])
+    out = enc(images)
+    assert out.shape == (2, 10) and out.abs().max() <= 1
+    assert enc(images, bf16=True).shape == (2, 10)
+    with pytest.raises(ValueError, match="must divide by the 3 images"):
+        ImageEncoder((6, 84, 84), channels=32, pool="keypoints", image_groups=3)
+    with pytest.raises(ValueError, match="pool must be one of"):
+        ImageEncoder((6, 84, 84), pool="mean")
+    with pytest.raises(ValueError, match="keypoints need conv maps of at least 3x3 positions"):
+        ImageEncoder((6, 24, 24), channels=12, pool="keypoints", image_groups=3)  # 1x1 maps
+
+
+def test_keypoints_encoder_learns_where_a_bright_spot_is():
+    """Regressed on images of one camera whose bright spot sits at a random (x, y), the keypoints encoder and a
+    linear head locate the spot (the moments are differentiable in the conv weights and the temperature)."""
+    th.manual_seed(0)
+    rng = np.random.default_rng(0)
+    size = 48
+    enc = ImageEncoder((6, size, size), features_dim=16, channels=12, pool="keypoints", image_groups=3)
+    head = th.nn.Linear(16, 2)
+    optimizer = th.optim.Adam([*enc.parameters(), *head.parameters()], lr=3e-3)
+
+    def batch(n):
+        xy = rng.uniform(0.2, 0.8, (n, 2))
+        images = rng.integers(0, 60, (n, 6, size, size)).astype(np.uint8)
+        for i, (x, y) in enumerate((size * xy).astype(int)):
+            images[i, 0:2, y - 2:y + 2, x - 2:x + 2] = 255  # the first camera only
+        return th.as_tensor(images), th.as_tensor(xy, dtype=th.float32)
+
+    for _ in range(300):
+        images, xy = batch(32)
+        loss = F.mse_loss(head(enc(images)), xy)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    images, xy = batch(256)
+    with th.no_grad():
+        residual = (F.mse_loss(head(enc(images)), xy) / xy.var(0).mean()).item()
+    assert residual < 0.1, residual
 
 
 def _assert_edge_replicated_shifts(original: th.Tensor, shifted: th.Tensor, pad: int) -> set[tuple[int, int]]:
@@ -410,9 +487,10 @@ def test_predict_deterministic_is_repeatable_and_is_the_mean():
     assert len(stochastic) > 1
 
 
-def test_save_load_round_trip_and_continue_learning(tmp_path):
-    env = PointReachEnv()
-    model = _agent(env)
+@pytest.mark.parametrize("encoder", [{}, {"encoder_pool": "keypoints", "encoder_channels": 12}], ids=["flatten", "keypoints"])
+def test_save_load_round_trip_and_continue_learning(tmp_path, encoder):
+    env = PointReachEnv(image_shape=(6, 48, 48) if encoder else IMG)  # keypoints need maps of several positions
+    model = _agent(env, **encoder)
     model.learn(120)
     obs, _ = env.reset(seed=5)
     action, _ = model.predict(obs, deterministic=True)

@@ -145,6 +145,12 @@ class SacParams:
     tau: float = dataclasses.field(metadata=_check(_positive))
     device: Literal["auto", "cpu", "cuda"]
     features_dim: int = dataclasses.field(metadata=_check(_positive))
+    encoder_channels: int = dataclasses.field(metadata=_check(_positive))
+    """Conv filters of the image encoder, all cameras together (with ``keypoints``: a multiple of the cameras)."""
+    encoder_pool: Literal["flatten", "keypoints"]
+    """How the encoder's conv maps become features (``dqpipe.learn.encoder``): ``flatten`` (every position into
+    a linear layer) or ``keypoints`` (each camera's own convolutions, then each map's spatial-softmax mean
+    position and covariance: where things are and which way they lie)."""
     augment: bool
     precision: Literal["auto", "bf16", "fp32"]
     asymmetric: bool

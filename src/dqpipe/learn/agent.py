@@ -42,9 +42,16 @@ from stable_baselines3.common.vec_env import VecEnv
 from torch.nn import functional as F
 
 from dqpipe.config import SacParams
+from dqpipe.errors import ConfigError
 from dqpipe.learn.buffer import CompactDictReplayBuffer, check_buffer_fits
 from dqpipe.learn.encoder import DEFAULT_KERNEL_SIZES, DEFAULT_STRIDES
-from dqpipe.learn.policy import IMAGES_KEY, SharedEncoderSACPolicy, bf16_supported, random_shift
+from dqpipe.learn.policy import (
+    IMAGES_KEY,
+    SharedEncoderSACPolicy,
+    bf16_supported,
+    random_shift,
+)
+from dqpipe.sim.cameras import CAMERA_NAMES
 
 WARMUPS = ("random", "oracle", "policy")
 
@@ -346,7 +353,6 @@ def make_agent(
     verbose: int = 0,
     augment_pad: int = 4,
     channels_last: bool = True,
-    encoder_channels: int = 32,
     encoder_strides: Sequence[int] = DEFAULT_STRIDES,
     encoder_kernel_sizes: Sequence[int] = DEFAULT_KERNEL_SIZES,
     buffer_bf16_images: bool | None = None,
@@ -354,20 +360,26 @@ def make_agent(
     """An ``ImageSAC`` for a dqpipe env (one env; see :mod:`dqpipe.learn.policy` for the observation contract)
     with the settings of ``sac`` (:class:`~dqpipe.config.SacParams`, ``params.yaml``'s ``sac``).
 
-    Checks that the replay buffer fits in memory first (``ConfigError`` naming the largest
-    ``sac.buffer_size`` that fits), before the env is stepped.
+    Checks that the encoder's filters split over the cameras and that the replay buffer fits in memory first
+    (``ConfigError`` naming the fix, e.g. the largest ``sac.buffer_size`` that fits), before the env is stepped.
 
     Args:
         learning_starts, warmup: override ``sac``'s (fine-tuning warms up on its own policy).
         available_bytes: memory the buffer may use, for the guard (default: psutil's available).
         augment_pad: DrQ random-shift range in pixels when ``sac.augment``.
-        channels_last, encoder_channels, encoder_strides, encoder_kernel_sizes: the encoder's layout
+        channels_last, encoder_strides, encoder_kernel_sizes: the encoder's layout
             (``dqpipe.learn.encoder``); the defaults are the fastest measured that keep 16×16 positions at 84×84.
         buffer_bf16_images: ``ImageSAC``'s ``bf16_buffer_images`` (None: automatic; for benchmarks and tests).
     """
     n_envs = env.num_envs if isinstance(env, VecEnv) else 1
     if n_envs != 1:
         raise ValueError(f"make_agent supports one env, got a VecEnv with {n_envs}")
+    cameras = len(CAMERA_NAMES)
+    if sac.encoder_pool == "keypoints" and sac.encoder_channels % cameras:
+        raise ConfigError(
+            f"sac.encoder_channels={sac.encoder_channels} must be a multiple of the {cameras} cameras with "
+            f"sac.encoder_pool=keypoints (each camera has its own filters): use {cameras * round(sac.encoder_channels / cameras)}"
+        )
     torch_device = get_device(sac.device)
     use_bf16 = bf16_supported(torch_device) if sac.precision in ("auto", "bf16") else False
     bf16_images = bf16_buffer_images(use_bf16, torch_device) if buffer_bf16_images is None else buffer_bf16_images
@@ -392,7 +404,9 @@ def make_agent(
             "asymmetric": sac.asymmetric,
             "bf16": use_bf16,
             "channels_last": channels_last,
-            "encoder_channels": encoder_channels,
+            "encoder_channels": sac.encoder_channels,
+            "encoder_pool": sac.encoder_pool,
+            "encoder_image_groups": len(CAMERA_NAMES),
             "encoder_strides": tuple(encoder_strides),
             "encoder_kernel_sizes": tuple(encoder_kernel_sizes),
             "actor_sees_target": sac.encoder == "state",

@@ -1,8 +1,17 @@
 """The image encoder shared by the SAC actor and critics.
 
-A conv stack (``kernel_sizes``/``strides`` per layer, ``channels`` filters, ReLU), then
+A conv stack (``kernel_sizes``/``strides`` per layer, ``channels`` filters, ReLU), a pool, then
 Linear → LayerNorm → tanh to a ``features_dim`` vector in (-1, 1). The flatten size is computed from
 the image shape, so any resolution the convolutions leave at least 1×1 of works.
+
+Pools (``pool``):
+- ``flatten``: every position of every map into the linear layer (DrQ / SAC-AE). Its 8 192 × 50 weights can
+  tell one training episode from another, and on the yaw they do: see ``benchmarks/RESULTS.md``.
+- ``keypoints``: each camera's images go through convolutions of their own (grouped convs, ``image_groups``
+  groups of input channels), and each final map is reduced to the moments of its spatial softmax: the mean
+  position (x, y) and the covariance (xx, xy, yy) in image coordinates in [-1, 1] (Levine et al. 2016's
+  feature points, plus the second moments). An elongated blob's covariance carries its orientation with the
+  half-turn symmetry of a grasp, and positions generalise across object placements by construction.
 
 Input: uint8 images (B, C, H, W) with values 0..255 (for dqpipe: 3 cameras × (grey, depth), channel
 first), or bf16 images of the same 0..255 values (exact in bf16; a buffer storing bf16 hands them over
@@ -27,6 +36,8 @@ from torch.nn import functional as F
 
 DEFAULT_KERNEL_SIZES = (8, 3, 3)
 DEFAULT_STRIDES = (4, 1, 1)
+POOLS = ("flatten", "keypoints")
+MOMENTS_PER_MAP = 5  # mean x, y; covariance xx, xy, yy
 
 
 def conv_output_hw(
@@ -54,6 +65,26 @@ class InputScaledConv2d(nn.Conv2d):
                         self.groups)
 
 
+class SpatialMoments(nn.Module):
+    """(B, C, H, W) maps → (B, 5C): per map, the mean (x, y) and covariance (xx, xy, yy) of its spatial softmax
+    (a learned temperature per map), in image coordinates from -1 (left, top) to 1 (right, bottom)."""
+
+    def __init__(self, channels: int, height: int, width: int):
+        super().__init__()
+        ys, xs = th.meshgrid(th.linspace(-1.0, 1.0, height), th.linspace(-1.0, 1.0, width), indexing="ij")
+        self.register_buffer("grid", th.stack([xs.flatten(), ys.flatten()]), persistent=False)  # (2, HW)
+        self.log_temperature = nn.Parameter(th.zeros(channels, 1))
+
+    def forward(self, maps: th.Tensor) -> th.Tensor:
+        weights = th.softmax(maps.flatten(2).float() / self.log_temperature.exp(), dim=-1)  # (B, C, HW)
+        x, y = self.grid
+        mean_x, mean_y = (weights * x).sum(-1), (weights * y).sum(-1)
+        xx = (weights * x * x).sum(-1) - mean_x * mean_x
+        xy = (weights * x * y).sum(-1) - mean_x * mean_y
+        yy = (weights * y * y).sum(-1) - mean_y * mean_y
+        return th.cat([mean_x, mean_y, xx, xy, yy], dim=1)
+
+
 class ImageEncoder(nn.Module):
     """uint8 (B, C, H, W) images → (B, features_dim) features in (-1, 1).
 
@@ -65,6 +96,9 @@ class ImageEncoder(nn.Module):
         kernel_sizes: one square kernel size per conv layer (same length as ``strides``), or one int
             for all layers. Default (8, 3, 3) with strides (4, 1, 1): see the module docstring.
         channels_last: keep activations in NHWC memory order (faster oneDNN convolutions on CPU).
+        pool: ``flatten`` or ``keypoints`` (see the module docstring).
+        image_groups: with ``keypoints``, the number of images stacked along the channels (cameras), each with
+            convolutions of its own; ``channels`` and the input channels must divide by it.
     """
 
     def __init__(
@@ -75,6 +109,8 @@ class ImageEncoder(nn.Module):
         strides: Sequence[int] = DEFAULT_STRIDES,
         channels_last: bool = True,
         kernel_sizes: int | Sequence[int] = DEFAULT_KERNEL_SIZES,
+        pool: str = "flatten",
+        image_groups: int = 1,
     ):
         super().__init__()
         in_channels, height, width = (int(v) for v in image_shape)
@@ -90,15 +126,29 @@ class ImageEncoder(nn.Module):
                 f"images of {height}x{width} px are too small for conv kernels {kernels} with strides {strides}: "
                 "use fewer layers, smaller kernels or smaller strides"
             )
+        if pool not in POOLS:
+            raise ValueError(f"encoder pool must be one of {POOLS}, got {pool!r}")
+        if pool == "keypoints" and min(out_h, out_w) < 3:
+            raise ValueError(
+                f"keypoints need conv maps of at least 3x3 positions; {height}x{width} px images leave {out_h}x{out_w}: "
+                "use larger images or smaller strides"
+            )
+        groups = image_groups if pool == "keypoints" else 1
+        if in_channels % groups or channels % groups:
+            raise ValueError(f"{in_channels} image channels and {channels} filters must divide by the {groups} images")
         layers: list[nn.Module] = []
         for i, (kernel, stride) in enumerate(zip(kernels, strides)):
             # The first conv sees raw 0..255 pixel values and scales them by 1/255 through its weights.
-            conv = InputScaledConv2d(in_channels, channels, kernel, stride=stride) if i == 0 else nn.Conv2d(
-                channels, channels, kernel, stride=stride
+            conv = InputScaledConv2d(in_channels, channels, kernel, stride=stride, groups=groups) if i == 0 else nn.Conv2d(
+                channels, channels, kernel, stride=stride, groups=groups
             )
             layers += [conv, nn.ReLU(inplace=True)]
+        if pool == "keypoints":
+            layers.pop()  # the softmax reads the last conv's raw responses (Levine et al.)
         self.convs = nn.Sequential(*layers)
-        self.flatten_dim = channels * out_h * out_w
+        self.pool_name = pool
+        self.moments = SpatialMoments(channels, out_h, out_w) if pool == "keypoints" else None
+        self.flatten_dim = channels * (MOMENTS_PER_MAP if pool == "keypoints" else out_h * out_w)
         self.output_hw = (out_h, out_w)
         self.head = nn.Sequential(nn.Linear(self.flatten_dim, features_dim), nn.LayerNorm(features_dim), nn.Tanh())
         self.features_dim = features_dim
@@ -131,6 +181,10 @@ class ImageEncoder(nn.Module):
             x = images.to(dtype=dtype, memory_format=th.channels_last if self.channels_last else th.contiguous_format)
         linear, norm, squash = self.head
         with th.autocast(device_type=x.device.type, dtype=th.bfloat16, enabled=bf16):
-            x = linear(self.convs(x).flatten(1))
+            maps = self.convs(x)
+            if self.moments is None:
+                x = linear(maps.flatten(1))
+        if self.moments is not None:
+            x = linear(self.moments(maps))  # in fp32: the moments are small numbers a bf16 rounding would blur
         # LayerNorm and tanh in fp32: the features feed every loss.
         return squash(norm(x.float()))

@@ -66,7 +66,7 @@ def pose_from_frame(relative: th.Tensor, frame: th.Tensor) -> th.Tensor:
     return th.cat(parts, dim=1)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _bf16_supported_on(device_type: str) -> bool:
     if device_type == "cuda":
         return th.cuda.is_available() and th.cuda.is_bf16_supported()
@@ -151,7 +151,8 @@ class SharedEncoderSACPolicy(BasePolicy):
     Args:
         features_dim: image feature length.
         net_arch: hidden layers of the actor and of each Q MLP.
-        encoder_channels, encoder_strides, encoder_kernel_sizes: see ``ImageEncoder``.
+        encoder_channels, encoder_strides, encoder_kernel_sizes, encoder_pool, encoder_image_groups: see
+            ``ImageEncoder`` (``pool``, ``image_groups``).
         asymmetric: let the critic see the privileged keys (``"target"``) when present.
         bf16: bf16 autocast for the encoder's conv stack and linear layer (fp32 master weights).
         channels_last: NHWC activations in the encoder.
@@ -185,6 +186,8 @@ class SharedEncoderSACPolicy(BasePolicy):
         actor_sees_target: bool = False,
         aux_target: bool = False,
         aux_frame: str = "base",
+        encoder_pool: str = "flatten",
+        encoder_image_groups: int = 1,
     ):
         if use_sde:
             raise ValueError("SharedEncoderSACPolicy does not support gSDE (use_sde=True)")
@@ -203,6 +206,7 @@ class SharedEncoderSACPolicy(BasePolicy):
         self.encoder_channels = encoder_channels
         self.encoder_strides = tuple(encoder_strides)
         self.encoder_kernel_sizes = tuple(encoder_kernel_sizes)
+        self.encoder_pool, self.encoder_image_groups = encoder_pool, encoder_image_groups
         self.asymmetric = asymmetric
         self.bf16 = bf16
         self.channels_last = channels_last
@@ -235,6 +239,8 @@ class SharedEncoderSACPolicy(BasePolicy):
             strides=self.encoder_strides,
             channels_last=channels_last,
             kernel_sizes=self.encoder_kernel_sizes,
+            pool=encoder_pool,
+            image_groups=encoder_image_groups,
         )
         # The target relative to the TCP (target_error): what a reach acts on. An MLP given both absolute poses
         # must learn their difference at centimetre scale itself, and learns the reach far more slowly.
@@ -275,6 +281,8 @@ class SharedEncoderSACPolicy(BasePolicy):
             encoder_channels=self.encoder_channels,
             encoder_strides=self.encoder_strides,
             encoder_kernel_sizes=self.encoder_kernel_sizes,
+            encoder_pool=self.encoder_pool,
+            encoder_image_groups=self.encoder_image_groups,
             asymmetric=self.asymmetric,
             bf16=self.bf16,
             channels_last=self.channels_last,
