@@ -101,6 +101,7 @@ sac:
   aux_frame: base                    # the aux head estimates the target in the base frame | tcp (relative to the TCP, then composed)
   warmup: random                     # the first learning_starts steps: random actions | oracle (noisy demonstrations)
   warmup_noise: 0.1                  # std of the oracle warm-up's action noise (at 0.3 the demos never descend: 97 mm final error)
+  warmup_yaw_offset_rad: 0.0         # oracle demos aim at the target turned by a random yaw up to this (the gripper's yaw then tells nothing)
   initial_ent_coef: 1.0              # SAC's α at the start, then auto-tuned (SB3's default: 1)
   overlap: false                     # collect the next rollout while this one's updates run (one rollout of policy lag)
 

@@ -217,3 +217,36 @@ def test_a_stale_run_is_moved_aside_not_deleted(tiny_params, scene_assets, tmp_p
     stale = paths.run_dir.with_name(paths.run_dir.name + ".stale")
     assert (stale / "checkpoint" / "state.json").read_text() == old
     assert (paths.checkpoint_dir / "state.json").read_text() != old
+
+
+@pytest.mark.parametrize("offset_rad", [0.0, 1.2])
+def test_oracle_warmup_aims_at_the_target_turned_by_a_yaw_offset(small_params, scene_assets, offset_rad):
+    """sac.warmup_yaw_offset_rad: the demonstrations end at the target's orientation without it, and with it at
+    errors spread up to the offset (their gripper's yaw tells no longer the target's)."""
+    import gymnasium as gym
+
+    from dqpipe.env import ReachEnv
+    from dqpipe.learn.agent import make_agent
+
+    class FinalAngles(gym.Wrapper):
+        def __init__(self, env):
+            super().__init__(env)
+            self.final_angles = []
+
+        def step(self, action):
+            observation, reward, terminated, truncated, info = self.env.step(action)
+            if terminated or truncated:
+                self.final_angles.append(info["angle_error_rad"])
+            return observation, reward, terminated, truncated, info
+
+    env = FinalAngles(ReachEnv(params=small_params, object_ids=scene_assets.object_ids, scene_dir=scene_assets.scene_dir,
+                               objects_manifest=scene_assets.objects_manifest, privileged=True, max_steps=25))
+    sac = dataclasses.replace(small_params.sac, warmup="oracle", warmup_noise=0.0, warmup_yaw_offset_rad=offset_rad,
+                              learning_starts=150, buffer_size=200, batch_size=8, torch_threads=1)
+    make_agent(env, sac, seed=3).learn(150)
+    angles = np.array(env.final_angles)
+    assert len(angles) >= 5
+    if offset_rad == 0.0:
+        assert angles.max() < 0.05, angles
+    else:
+        assert angles.mean() > 0.2 and angles.max() < offset_rad + 0.05, angles

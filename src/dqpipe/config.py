@@ -168,6 +168,9 @@ class SacParams:
     """The behaviour policy of the first ``learning_starts`` steps: uniform random actions, or the
     scripted oracle with Gaussian noise of std ``warmup_noise`` (demonstrations in the replay buffer)."""
     warmup_noise: float = dataclasses.field(metadata=_check(_non_negative))
+    warmup_yaw_offset_rad: float = dataclasses.field(metadata=_check(_non_negative))
+    """With the oracle warm-up, each demonstration aims at its target turned about the vertical by its own
+    offset, uniform in ±this (rad; 0: the true target): the gripper's yaw then gives the target's away no more."""
     initial_ent_coef: float = dataclasses.field(metadata=_check(_positive))
     """SAC's entropy coefficient α at the start (then tuned to the target entropy); SB3's default is 1."""
     overlap: bool

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 import torch as th
+from scipy.spatial.transform import Rotation
 from stable_baselines3 import SAC
 from stable_baselines3.common.save_util import load_from_zip_file, recursive_setattr
 from stable_baselines3.common.type_aliases import GymEnv
@@ -67,6 +68,10 @@ class ImageSAC(SAC):
             uniform actions), ``"oracle"`` (the env's ``oracle_action`` plus Gaussian noise of std
             ``warmup_noise``: demonstrations in the replay buffer) or ``"policy"`` (the current actor,
             sampled: fine-tuning fills the buffer with its own behaviour before updating).
+        warmup_yaw_offset_rad: with ``"oracle"``, each demonstration aims at its target turned about the base's
+            vertical by its own offset, uniform in ±this (radians; 0: the true target). The oracle turns the
+            gripper to the target's yaw, which the fixed cameras show: the offset keeps the gripper's yaw from
+            giving the target's away to an encoder trained on these frames.
         overlap: collect the next rollout while this one's updates run (see the module docstring).
         critic_trains_encoder: the critic loss reaches the encoder (False: the critic reads detached features,
             and only the aux head's loss trains the encoder; ``sac.encoder: aux_only``).
@@ -87,6 +92,7 @@ class ImageSAC(SAC):
         aux_weight: float = 1.0,
         warmup: str = "random",
         warmup_noise: float = 0.3,
+        warmup_yaw_offset_rad: float = 0.0,
         overlap: bool = False,
         bf16_buffer_images: bool | None = None,
         critic_trains_encoder: bool = True,
@@ -100,6 +106,8 @@ class ImageSAC(SAC):
         self.behaviour_generator = th.Generator().manual_seed(int(kwargs.get("seed") or 0))
         self.aux_weight = aux_weight
         self.warmup, self.warmup_noise = warmup, warmup_noise
+        self.warmup_yaw_offset_rad = warmup_yaw_offset_rad
+        self._yaw_offset_episode, self._yaw_offset_rad = -1, 0.0  # the episode whose offset was drawn, and it
         self._warmup_rng = np.random.default_rng(kwargs.get("seed"))
         self.augment_pad = augment_pad
         self.bf16_buffer_images = bf16_buffer_images
@@ -113,12 +121,25 @@ class ImageSAC(SAC):
         if self.num_timesteps >= learning_starts or self.warmup == "random":
             return super()._sample_action(learning_starts, action_noise, n_envs)
         if self.warmup == "oracle":
-            actions = np.asarray(self.env.env_method("oracle_action"), dtype=np.float64)
+            goal_quat = self._warmup_goal_quat()
+            goal = {} if goal_quat is None else {"goal_quat_xyzw": goal_quat}
+            actions = np.asarray(self.env.env_method("oracle_action", **goal), dtype=np.float64)
             actions = actions + self._warmup_rng.normal(0.0, self.warmup_noise, actions.shape)
         else:
             actions, _ = self.predict(self._last_obs, deterministic=False)
         actions = np.clip(actions, -1.0, 1.0).astype(np.float32)
         return actions, actions
+
+    def _warmup_goal_quat(self) -> np.ndarray | None:
+        """The demonstration's goal orientation (x, y, z, w; base frame): the target's, turned by this episode's
+        yaw offset (None: the true target)."""
+        if not getattr(self, "warmup_yaw_offset_rad", 0.0):
+            return None
+        if self._episode_num != self._yaw_offset_episode:
+            self._yaw_offset_episode = self._episode_num
+            self._yaw_offset_rad = float(self._warmup_rng.uniform(-self.warmup_yaw_offset_rad, self.warmup_yaw_offset_rad))
+        target = Rotation.from_quat(np.asarray(self.env.get_attr("target_quat_xyzw")[0], dtype=np.float64))
+        return (Rotation.from_euler("z", self._yaw_offset_rad) * target).as_quat()
 
     pending_updates = 0
     """Gradient steps SB3's loop owed when the checkpoint this model resumed from was taken (it
@@ -418,6 +439,7 @@ def make_agent(
         aux_weight=sac.aux_weight,
         warmup=sac.warmup if warmup is None else warmup,
         warmup_noise=sac.warmup_noise,
+        warmup_yaw_offset_rad=sac.warmup_yaw_offset_rad,
         overlap=sac.overlap,
         bf16_buffer_images=buffer_bf16_images,
         critic_trains_encoder=sac.encoder != "aux_only",
