@@ -109,6 +109,9 @@ VARIANTS = {
     "ours_uint8_buffer": dict(buffer_bf16_images=False),
     "ours_no_augment": dict(augment=False),
     "ours_prev_encoder_3x3_s2211": dict(encoder_strides=(2, 2, 1, 1), encoder_kernel_sizes=(3, 3, 3, 3)),
+    "ours_keypoints_48": dict(encoder="aux_only", aux_frame="tcp", encoder_pool="keypoints", encoder_channels=48),
+    "ours_keypoints_24": dict(encoder="aux_only", aux_frame="tcp", encoder_pool="keypoints", encoder_channels=24),
+    "ours_aux_only_tcp": dict(encoder="aux_only", aux_frame="tcp"),  # the learning profile's flatten encoder
 }
 
 
