@@ -107,7 +107,7 @@ class ImageSAC(SAC):
         self.aux_weight = aux_weight
         self.warmup, self.warmup_noise = warmup, warmup_noise
         self.warmup_yaw_offset_rad = warmup_yaw_offset_rad
-        self._yaw_offset_episode, self._yaw_offset_rad = -1, 0.0  # the episode whose offset was drawn, and it
+        self._yaw_offset_episode, self._yaw_offset_rad = -1, 0.0  # the episode whose offset was drawn, and the offset
         self._warmup_rng = np.random.default_rng(kwargs.get("seed"))
         self.augment_pad = augment_pad
         self.bf16_buffer_images = bf16_buffer_images
@@ -133,7 +133,7 @@ class ImageSAC(SAC):
     def _warmup_goal_quat(self) -> np.ndarray | None:
         """The demonstration's goal orientation (x, y, z, w; base frame): the target's, turned by this episode's
         yaw offset (None: the true target)."""
-        if not getattr(self, "warmup_yaw_offset_rad", 0.0):
+        if not self.warmup_yaw_offset_rad:
             return None
         if self._episode_num != self._yaw_offset_episode:
             self._yaw_offset_episode = self._episode_num
@@ -427,7 +427,7 @@ def make_agent(
             "channels_last": channels_last,
             "encoder_channels": sac.encoder_channels,
             "encoder_pool": sac.encoder_pool,
-            "encoder_image_groups": len(CAMERA_NAMES),
+            "encoder_image_groups": cameras,
             "encoder_strides": tuple(encoder_strides),
             "encoder_kernel_sizes": tuple(encoder_kernel_sizes),
             "actor_sees_target": sac.encoder == "state",

@@ -146,7 +146,6 @@ class ImageEncoder(nn.Module):
         if pool == "keypoints":
             layers.pop()  # the softmax reads the last conv's raw responses (Levine et al.)
         self.convs = nn.Sequential(*layers)
-        self.pool_name = pool
         self.moments = SpatialMoments(channels, out_h, out_w) if pool == "keypoints" else None
         self.flatten_dim = channels * (MOMENTS_PER_MAP if pool == "keypoints" else out_h * out_w)
         self.output_hw = (out_h, out_w)
