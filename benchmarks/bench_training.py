@@ -26,7 +26,6 @@ import os
 import platform
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -38,11 +37,10 @@ os.dup2(2, 1)
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from dqpipe.config import load_params  # noqa: E402
 from dqpipe.evaluate import agent_policy, run_episodes  # noqa: E402
 from dqpipe.learn.agent import make_agent  # noqa: E402
 from dqpipe.learn.train import make_env, training_env  # noqa: E402
-from dqpipe.profile import apply_profile  # noqa: E402
+from dqpipe.profile import params_with  # noqa: E402
 from dqpipe.sim.robot import Robot  # noqa: E402
 from dqpipe.sim.world import World  # noqa: E402
 from dqpipe.task import episode_list, sample_episode  # noqa: E402
@@ -102,19 +100,15 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
 
-    with tempfile.TemporaryDirectory(prefix="bench_training_") as tmp:
-        params_path = Path(tmp) / "params.yaml"
-        params_path.write_text(args.params.read_text())
-        apply_profile(None, params_path, args.assignments)
-        params = load_params(params_path)
+    params = params_with(args.params, args.assignments)
     sac = params.sac
     torch.set_num_threads(sac.torch_threads)
-    object_ids = (params.objects.pretrain,)
+    object_ids = params.objects.pretrain  # a tuple of ids: one object or several
 
     env = make_env(params, object_ids, args.scene_dir, args.objects_manifest)
     rng = np.random.default_rng(args.seed)
     env.reset(seed=args.seed)
-    info = env.catalogue[params.objects.pretrain]
+    info = env.catalogue[object_ids[0]]  # the bare scene holds one object
     minimal = MinimalScene(params, args.scene_dir, info.urdf, env.robot.table_top_base_z_m + info.com_height_m)
 
     def env_step() -> None:

@@ -8,7 +8,7 @@ import yaml
 
 from dqpipe.config import load_params
 from dqpipe.errors import ConfigError
-from dqpipe.profile import apply_profile, main
+from dqpipe.profile import apply_profile, main, params_with
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -71,3 +71,16 @@ def test_profiles_stack_and_one_set_takes_several_assignments(params_copy):
     assert params.sac.aux_frame == "tcp"
     assert params.objects.pretrain == params.objects.train  # the learning profile pre-trains on the whole subset
     assert params.seed == 3 and params.reward == "euler"
+
+
+def test_params_with_applies_assignments_and_leaves_the_file(params_copy):
+    """The benchmarks' `--set`: the overridden params, validated, params.yaml untouched."""
+    original = params_copy.read_text()
+    params = params_with(params_copy, ["scene.camera_resolution=128", "sac.encoder=aux_only"])
+    assert params.scene.camera_resolution == 128 and params.sac.encoder == "aux_only"
+    assert params_with(params_copy) == load_params(params_copy)
+    with pytest.raises(ConfigError, match="not in params.yaml"):
+        params_with(params_copy, ["scene.new_knob=1"])
+    with pytest.raises(ConfigError, match="use one of dq, euler"):
+        params_with(params_copy, ["reward=typo"])
+    assert params_copy.read_text() == original

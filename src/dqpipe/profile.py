@@ -16,8 +16,8 @@ from pathlib import Path
 import yaml
 from ruamel.yaml import YAML
 
-from dqpipe.config import params_from_dict
 from dqpipe.cli import exit_status
+from dqpipe.config import Params, params_from_dict
 from dqpipe.errors import ConfigError
 from dqpipe.io import write_text_atomic
 
@@ -74,6 +74,15 @@ def apply_profile(profile_path: Path | None | list[Path], params_path: Path, ass
     text = buffer.getvalue()
     params_from_dict(yaml.safe_load(text))  # the merged params must still be valid
     write_text_atomic(params_path, text)
+
+
+def params_with(params_path: Path, assignments: list[str] = ()) -> Params:
+    """``params_path``'s params with ``KEY=VALUE`` assignments applied, validated, the file left untouched
+    (for benchmarks that try a param without editing params.yaml)."""
+    document = yaml.safe_load(params_path.read_text()) or {}
+    for assignment in assignments:
+        merge_overrides(document, parse_assignment(assignment))
+    return params_from_dict(document)
 
 
 def main(argv: list[str] | None = None) -> int:
