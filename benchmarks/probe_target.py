@@ -18,6 +18,7 @@ will make it; if far below, the signal is lost in the RL training. Run from the 
     python benchmarks/probe_target.py --yaw-offset 1.57    # the gripper's yaw decorrelated from the target's
     python benchmarks/probe_target.py --encoder-pool keypoints --encoder-channels 48   # per-camera soft keypoints
     python benchmarks/probe_target.py --frames-cache /tmp/probe.npz ...   # collect once, compare encoders on it
+    python benchmarks/probe_target.py --set scene.camera_resolution=128    # any param, params.yaml untouched
     python benchmarks/probe_target.py --model runs/NAME/models/finetune/best_model.zip   # a trained agent's head
     python benchmarks/probe_target.py --model M --rollouts agent --replay-buffer runs/NAME/models/finetune/checkpoint/replay_buffer.pkl
 
@@ -29,6 +30,7 @@ or where its head puts the target (perception).
 """
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -38,7 +40,6 @@ import pybullet
 import torch as th
 from gymnasium import spaces
 
-from dqpipe.config import load_params
 from dqpipe.env import ReachEnv
 from dqpipe.learn.encoder import POOLS
 from dqpipe.learn.policy import (
@@ -48,6 +49,7 @@ from dqpipe.learn.policy import (
     SharedEncoderSACPolicy,
     random_shift,
 )
+from dqpipe.profile import params_with
 from dqpipe.sim.cameras import CAMERA_NAMES
 from dqpipe.task import episode_list
 
@@ -184,6 +186,9 @@ def main() -> None:
                              "options, else collect them and write it")
     parser.add_argument("--aux-frame", choices=AUX_FRAMES, default=None,
                         help="the frame the head estimates the target in; default: params.yaml's sac.aux_frame")
+    parser.add_argument("--params", type=Path, default=Path("params.yaml"))
+    parser.add_argument("--set", dest="assignments", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="params overrides, e.g. scene.camera_resolution=128 (as `python -m dqpipe.profile --set`)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--model", help="a trained agent (best_model.zip) whose aux head to measure instead")
@@ -201,7 +206,7 @@ def main() -> None:
         parser.error("--rollouts agent and --replay-buffer need --model")
     th.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    params = load_params()
+    params = params_with(args.params, args.assignments)
     ids = params.objects.train
     env = ReachEnv(params=params, object_ids=ids, privileged=True)
     env.reset(seed=args.seed)
@@ -216,11 +221,13 @@ def main() -> None:
         if agent.policy.aux_head is None:
             raise SystemExit(f"{args.model} has no aux head (sac.encoder critic or state): nothing to measure")
         args.episodes = 0  # only the mean target is fitted: on the same training frames' seed, fewer of them
-    collection = [args.episodes, args.test_episodes, args.noise, args.seed, args.yaw_offset]
+    # The frames depend on the params too (resolution, cameras, substeps): the whole params go in the key.
+    collection = json.dumps([args.episodes, args.test_episodes, args.noise, args.seed, args.yaw_offset,
+                             dataclasses.asdict(params)], sort_keys=True, default=str)
     cached = None
     if args.frames_cache and agent is None and Path(args.frames_cache).exists():
         with np.load(args.frames_cache) as file:
-            if file["collection"].tolist() == collection:
+            if str(file["collection"]) == collection:
                 cached = {split: {k[len(split) + 1:]: file[k] for k in file.files if k.startswith(split + "/")}
                           for split in ("train", "test")}
     if cached is not None:
