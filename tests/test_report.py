@@ -14,7 +14,7 @@ from PIL import Image
 from dqpipe.errors import AssetError
 from dqpipe.report import (
     FIGURES, PAPER_TABLE_III, aggregate_table_iii, fmt_interval, band_over_seeds, build_report, git_revision,
-    load_run, lock_hashes, main, read_training_curve, rolling_mean, runs_from_exp_show, seed_interval,
+    load_run, lock_hashes, main, per_object_rows, read_training_curve, rolling_mean, runs_from_exp_show, seed_interval,
     wilson_interval,
 )
 
@@ -401,3 +401,29 @@ def test_run_table_names_the_pretraining_objects(pretrain, train, cell):
     from dqpipe.report.aggregate import _pretrain_objects
 
     assert _pretrain_objects({"pretrain": pretrain, "train": train}) == cell
+
+
+def test_per_object_puts_runs_side_by_side_beside_the_first_runs_baselines(tmp_path, capsys):
+    first = write_run(tmp_path / "a", linear=0.11)
+    write_run(tmp_path / "b", linear=0.22, held_out=False)
+    per_object_file = first / "metrics" / "eval_per_object.json"
+    data = json.loads(per_object_file.read_text())
+    data["train"]["blind"] = {o: {"reach": {"linear_error_m": {"mean": 0.09}}} for o in TRAIN_OBJECTS[:1]}
+    per_object_file.write_text(json.dumps(data))
+
+    header, rows = per_object_rows([tmp_path / "a", tmp_path / "b"], metric="linear_error_m")
+    assert header == ["object", "a", "b", "blind", "oracle"]
+    assert [row[0] for row in rows] == list(TRAIN_OBJECTS)
+    assert rows[0][1:3] == [pytest.approx(0.11), pytest.approx(0.22)]  # the files' own per-object means
+    assert rows[1][1:3] == [pytest.approx(0.12), pytest.approx(0.23)]
+    assert rows[0][3] == pytest.approx(0.09) and rows[1][3] is None  # no blind figure for that object
+    assert rows[0][4] == pytest.approx(0.0123)
+
+    assert main(["per-object", "--runs", str(tmp_path / "a"), str(tmp_path / "b"), "--metric", "grasp_success"]) == 0
+    out = capsys.readouterr().out
+    assert "| 061_foam_brick | 0.750 | 0.750 | — | 1.000 |" in out
+    # A split a run lacks, and a missing run, each give one line naming the fix.
+    assert main(["per-object", "--runs", str(tmp_path / "b"), "--split", "held_out"]) == 2
+    assert main(["per-object", "--runs", str(tmp_path / "missing")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 2 and "pick --split train" in err and "dvc repro evaluate" in err

@@ -14,9 +14,10 @@ Two entry points:
   several runs grouped by configuration (``configurations``: all params but the reward and the seed), per
   group a DQ-vs-Euler verdict, Table III and Fig. 4 with t-intervals over seeds and Fig. 3 with a band;
 - ``python -m dqpipe.report table --runs DIR... --out table.csv``: one row per run.
+- ``python -m dqpipe.report per-object --runs DIR... [--metric M] [--split S]``: runs side by side per object.
 
 Modules: ``inputs`` (metrics files) → ``configurations``, ``statistics`` → ``figures`` and ``markdown`` (with ``provenance`` and
-``paper``'s figures) → ``single`` (one run) and ``aggregate`` (several).
+``paper``'s figures) → ``single`` (one run), ``aggregate`` (several) and ``per_object``.
 
 Figures are drawn with matplotlib's Agg renderer on ``matplotlib.figure.Figure`` objects (no pyplot
 global state, no display needed).
@@ -29,6 +30,7 @@ from dqpipe.report.figures import *  # noqa: F401,F403
 from dqpipe.report.inputs import *  # noqa: F401,F403
 from dqpipe.report.markdown import *  # noqa: F401,F403
 from dqpipe.report.paper import *  # noqa: F401,F403
+from dqpipe.report.per_object import *  # noqa: F401,F403
 from dqpipe.report.provenance import *  # noqa: F401,F403
 from dqpipe.report.single import *  # noqa: F401,F403
 from dqpipe.report.statistics import *  # noqa: F401,F403

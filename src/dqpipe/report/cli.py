@@ -1,4 +1,4 @@
-"""The command line: ``python -m dqpipe.report aggregate ...`` and ``python -m dqpipe.report table ...``."""
+"""The command line: ``python -m dqpipe.report aggregate ...``, ``... table ...`` and ``... per-object ...``."""
 
 from __future__ import annotations
 
@@ -7,15 +7,17 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
-
 from dqpipe.cli import exit_status
 from dqpipe.errors import DqpipeError
 from dqpipe.report.aggregate import build_aggregate, write_run_table
 from dqpipe.report.inputs import load_run, runs_from_exp_show
+from dqpipe.report.per_object import METRICS, SPLITS, per_object_markdown
+
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m dqpipe.report aggregate --runs DIR... [--experiments exp.json] --out DIR``, or
-    ``python -m dqpipe.report table --runs DIR... --out table.csv``."""
+    ``python -m dqpipe.report table --runs DIR... --out table.csv``, or
+    ``python -m dqpipe.report per-object --runs DIR... [--metric M] [--split S]`` (markdown on stdout)."""
     parser = argparse.ArgumentParser(prog="python -m dqpipe.report", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     agg = sub.add_parser("aggregate", help="Fig. 3 and Table III over several runs (seeds) per reward")
@@ -28,7 +30,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     tab = sub.add_parser("table", help="one row per run: errors beside blind, shuffled images and validation")
     tab.add_argument("--runs", nargs="+", type=Path, required=True, help="run folders, each holding metrics/ and params.yaml")
     tab.add_argument("--out", type=Path, required=True, help="the CSV to write")
+    per = sub.add_parser("per-object", help="runs side by side per object (markdown on stdout), beside the baselines")
+    per.add_argument("--runs", nargs="+", type=Path, required=True, help="run folders, each holding metrics/")
+    per.add_argument("--metric", choices=tuple(METRICS), default="angle_error_rad")
+    per.add_argument("--split", choices=SPLITS, default="train", help="the training or the held-out objects")
     args = parser.parse_args(argv)
+
+    if args.command == "per-object":
+        return exit_status(lambda: print(per_object_markdown(args.runs, args.metric, args.split)))
 
     if args.command == "table":
         def table() -> None:
