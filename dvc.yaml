@@ -250,6 +250,7 @@ stages:
       - src/dqpipe/report/inputs.py
       - src/dqpipe/report/markdown.py
       - src/dqpipe/report/paper.py
+      - src/dqpipe/report/per_object.py
       - src/dqpipe/report/provenance.py
       - src/dqpipe/report/single.py
       - src/dqpipe/report/statistics.py
