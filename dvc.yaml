@@ -202,6 +202,7 @@ stages:
       - src/dqpipe/learn/buffer.py
       - src/dqpipe/learn/encoder.py
       - src/dqpipe/learn/policy.py
+      - src/dqpipe/learn/snapshots.py
       - src/dqpipe/manipulation.py
       - src/dqpipe/oracle.py
       - src/dqpipe/physics.py

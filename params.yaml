@@ -102,6 +102,11 @@ sac:
   warmup: random                     # the first learning_starts steps: random actions | oracle (noisy demonstrations)
   warmup_noise: 0.1                  # std of the oracle warm-up's action noise (at 0.3 the demos never descend: 97 mm final error)
   warmup_yaw_offset_rad: 0.0         # oracle demos aim at the target turned by a random yaw up to this (the gripper's yaw then tells nothing)
+  aux_snapshots: 0                   # aux head trained on this many posed scenes per stage (0: on the replay batch)
+  aux_snapshot_frames: 4             # TCP poses per posed scene
+  aux_snapshot_yaw_offset_rad: 1.57  # posed TCP yaw = target's ± uniform this
+  aux_snapshot_position_noise_m: 0.02
+  aux_snapshot_tilt_rad: 0.1
   initial_ent_coef: 1.0              # SAC's α at the start, then auto-tuned (SB3's default: 1)
   overlap: false                     # collect the next rollout while this one's updates run (one rollout of policy lag)
 

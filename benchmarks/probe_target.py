@@ -19,6 +19,7 @@ will make it; if far below, the signal is lost in the RL training. Run from the 
     python benchmarks/probe_target.py --encoder-pool keypoints --encoder-channels 48   # per-camera soft keypoints
     python benchmarks/probe_target.py --frames-cache /tmp/probe.npz ...   # collect once, compare encoders on it
     python benchmarks/probe_target.py --set scene.camera_resolution=128    # any param, params.yaml untouched
+    python benchmarks/probe_target.py --snapshots 6000 --yaw-offset 1.57   # posed scenes, not episodes
     python benchmarks/probe_target.py --model runs/NAME/models/finetune/best_model.zip   # a trained agent's head
     python benchmarks/probe_target.py --model M --rollouts agent --replay-buffer runs/NAME/models/finetune/checkpoint/replay_buffer.pkl
 
@@ -49,6 +50,7 @@ from dqpipe.learn.policy import (
     SharedEncoderSACPolicy,
     random_shift,
 )
+from dqpipe.learn.snapshots import SnapshotPoses, collect_snapshots
 from dqpipe.profile import params_with
 from dqpipe.sim.cameras import CAMERA_NAMES
 from dqpipe.task import episode_list
@@ -119,6 +121,8 @@ def summary(estimate: np.ndarray, data: dict[str, np.ndarray], max_steps: int, o
     result = {}
     for phase, keep in PHASES.items():
         mask = np.array([keep(t, max_steps) for t in data["step"]])
+        if not mask.any():
+            continue  # snapshots have no first or last frames
         result[phase] = {"linear_error_mm": round(1000 * float(np.mean(linear[mask])), 1),
                          "angle_error_rad": round(float(np.mean(angle[mask])), 3)}
     last = np.array([PHASES["last_10_frames"](t, max_steps) for t in data["step"]])
@@ -170,6 +174,11 @@ def by_distance(estimate: np.ndarray, data: dict[str, np.ndarray]) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=150, help="training episodes (all frames kept)")
+    parser.add_argument("--snapshots", type=int, default=0, metavar="SCENES",
+                        help="train on posed scenes (dqpipe.learn.snapshots) instead of episodes: this many object "
+                             "placements, --snapshot-frames TCP poses each (yaw offset: --yaw-offset, default "
+                             "the params' sac.aux_snapshot_yaw_offset_rad)")
+    parser.add_argument("--snapshot-frames", type=int, default=4)
     parser.add_argument("--test-episodes", type=int, default=40, help="held-out episodes of the same objects")
     parser.add_argument("--updates", type=int, default=3000)
     parser.add_argument("--batch-size", type=int, default=256)
@@ -222,7 +231,7 @@ def main() -> None:
             raise SystemExit(f"{args.model} has no aux head (sac.encoder critic or state): nothing to measure")
         args.episodes = 0  # only the mean target is fitted: on the same training frames' seed, fewer of them
     # The frames depend on the params too (resolution, cameras, substeps): the whole params go in the key.
-    collection = json.dumps([args.episodes, args.test_episodes, args.noise, args.seed, args.yaw_offset,
+    collection = json.dumps([args.episodes, args.snapshots, args.snapshot_frames, args.test_episodes, args.noise, args.seed, args.yaw_offset,
                              dataclasses.asdict(params)], sort_keys=True, default=str)
     cached = None
     if args.frames_cache and agent is None and Path(args.frames_cache).exists():
@@ -233,9 +242,20 @@ def main() -> None:
     if cached is not None:
         train, test = cached["train"], cached["test"]
     else:
-        train = collect(env, episode_list(args.seed * 1000 + 11, max(args.episodes, 50), ids, center, half), args.noise,
-                        rng, yaw_offset_rad=args.yaw_offset)
-        test = collect(env, episode_list(args.seed * 1000 + 12, args.test_episodes, ids, center, half), args.noise, rng,
+        if args.snapshots:
+            poses = SnapshotPoses(args.snapshot_frames, args.yaw_offset or params.sac.aux_snapshot_yaw_offset_rad,
+                                  params.sac.aux_snapshot_position_noise_m, params.sac.aux_snapshot_tilt_rad)
+            snapshots = collect_snapshots(env, episode_list(args.seed * 1000 + 13, args.snapshots, ids, center, half),
+                                          poses, rng)
+            train = {"images": snapshots.images.numpy(), "tcp": snapshots.tcp.numpy(),
+                     "target": snapshots.target.numpy(), "object": snapshots.object_index,
+                     "step": np.full(len(snapshots), -1)}  # no episode phase
+        else:
+            train = collect(env, episode_list(args.seed * 1000 + 11, max(args.episodes, 50), ids, center, half),
+                            args.noise, rng, yaw_offset_rad=args.yaw_offset)
+        # Their own noise stream: the held-out frames stay the same whatever the training frames are.
+        test = collect(env, episode_list(args.seed * 1000 + 12, args.test_episodes, ids, center, half), args.noise,
+                       np.random.default_rng([args.seed, 12]),
                        agent=agent if args.rollouts == "agent" else None, yaw_offset_rad=args.yaw_offset)
         if args.frames_cache and agent is None:
             np.savez(args.frames_cache, collection=np.array(collection),

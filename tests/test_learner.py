@@ -654,6 +654,29 @@ def test_aux_only_encoder_learns_from_the_aux_head_alone():
     assert any(not th.equal(before[k], v) for k, v in model.policy.encoder.state_dict().items())  # the aux loss
 
 
+@pytest.mark.parametrize("encoder", ["aux", "aux_only"])
+def test_with_snapshots_the_aux_head_learns_from_them_and_not_from_the_replay_batch(encoder, tmp_path):
+    """sac.aux_snapshots: the aux loss is computed on posed-scene frames. Their targets sit at 5 m, the replay
+    buffer's within 1 m: the head's running target mean follows the snapshots. Not saved with the model."""
+    from dqpipe.learn.snapshots import SnapshotSet
+
+    count = 64
+    generator = th.Generator().manual_seed(0)
+    target = th.tensor([5.0, 5.0, 5.0, 0.0, 0.0, 0.0, 1.0]).repeat(count, 1)
+    tcp = th.cat([th.rand(count, 3, generator=generator), target[:, 3:]], dim=1)
+    images = th.randint(0, 255, (count, *IMG), generator=generator, dtype=th.uint8)
+    snapshots = SnapshotSet(images, tcp, target, np.zeros(count, dtype=int))
+    model = _agent(PointReachEnv(), encoder=encoder, learning_starts=40)
+    model.aux_snapshots = snapshots
+    before = {k: v.clone() for k, v in model.policy.encoder.state_dict().items()}
+    model.learn(60)
+    position_mean = model.policy.aux_target_mean[:3] / 10.0  # decimetres
+    assert th.allclose(position_mean, th.full((3,), 5.0), atol=0.01), position_mean
+    assert any(not th.equal(before[k], v) for k, v in model.policy.encoder.state_dict().items())
+    model.save(tmp_path / "model.zip")
+    assert ImageSAC.load(tmp_path / "model.zip", device="cpu").aux_snapshots is None
+
+
 def test_state_check_gives_the_actor_the_true_target_relative_to_the_tcp():
     env = PointReachEnv()
     model = _agent(env, encoder="state", learning_starts=1000)

@@ -250,3 +250,22 @@ def test_oracle_warmup_aims_at_the_target_turned_by_a_yaw_offset(small_params, s
         assert angles.max() < 0.05, angles
     else:
         assert angles.mean() > 0.2 and angles.max() < offset_rad + 0.05, angles
+
+
+def test_a_run_with_snapshots_trains_its_aux_head_on_the_stage_s_posed_scenes(tiny_params, scene_assets, tmp_path, capsys):
+    """sac.aux_snapshots: each stage collects its posed scenes of its objects (the same again on a resume)
+    before its first step, and every update's aux loss uses them."""
+    sac = dataclasses.replace(tiny_params.sac, encoder="aux_only", aux_snapshots=3, aux_snapshot_frames=2)
+    params = dataclasses.replace(tiny_params, sac=sac)
+    paths = RunPaths(tmp_path / "models" / "pretrain", tmp_path / "metrics" / "pretrain")
+    training = TrainingRun(params, "pretrain", paths, scene_dir=scene_assets.scene_dir,
+                           objects_manifest=scene_assets.objects_manifest, progress_bar=False)
+    training.run()
+    snapshots = training.model.aux_snapshots
+    assert 4 <= len(snapshots) <= 6 and "posed frames of 3 scenes" in capsys.readouterr().out
+    assert set(snapshots.object_index) <= set(range(len(params.objects.pretrain)))
+    again = TrainingRun(params, "pretrain", paths, scene_dir=scene_assets.scene_dir,
+                        objects_manifest=scene_assets.objects_manifest, progress_bar=False)
+    again.prepare()
+    assert torch.equal(again.model.aux_snapshots.images, snapshots.images)
+    assert torch.equal(again.model.aux_snapshots.target, snapshots.target)

@@ -171,6 +171,17 @@ class SacParams:
     warmup_yaw_offset_rad: float = dataclasses.field(metadata=_check(_non_negative))
     """With the oracle warm-up, each demonstration aims at its target turned about the vertical by its own
     offset, uniform in ±this (rad; 0: the true target): the gripper's yaw then gives the target's away no more."""
+    aux_snapshots: int = dataclasses.field(metadata=_check(_non_negative))
+    """With an aux head: 0, it learns from the replay batch's frames; else from this many posed scenes per
+    training stage (``dqpipe.learn.snapshots``: an object placement, TCP poses set by IK, no physics),
+    collected before the stage's first step, a batch of them every update."""
+    aux_snapshot_frames: int = dataclasses.field(metadata=_check(_positive))
+    """TCP poses per posed scene."""
+    aux_snapshot_yaw_offset_rad: float = dataclasses.field(metadata=_check(_non_negative))
+    """A posed TCP's yaw is the target's turned by a uniform ±this (rad) about the vertical."""
+    aux_snapshot_position_noise_m: float = dataclasses.field(metadata=_check(_non_negative))
+    aux_snapshot_tilt_rad: float = dataclasses.field(metadata=_check(_non_negative))
+    """Std of the posed TCP's position noise (m, per axis) and of its random tilt (rotation vector, rad)."""
     initial_ent_coef: float = dataclasses.field(metadata=_check(_positive))
     """SAC's entropy coefficient α at the start (then tuned to the target entropy); SB3's default is 1."""
     overlap: bool
@@ -320,6 +331,11 @@ def params_from_dict(data: dict) -> Params:
         raise ConfigError(
             f"finetune.warmup_steps={params.finetune.warmup_steps} is below sac.batch_size={params.sac.batch_size} "
             "(the first update needs a full batch): raise it"
+        )
+    if params.sac.aux_snapshots and params.sac.encoder not in ("aux", "aux_only"):
+        raise ConfigError(
+            f"sac.aux_snapshots={params.sac.aux_snapshots} trains the aux head, which sac.encoder={params.sac.encoder} "
+            "does not have: set sac.encoder to aux or aux_only, or sac.aux_snapshots to 0"
         )
     return params
 

@@ -30,7 +30,7 @@ from __future__ import annotations
 import copy
 import threading
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch as th
@@ -54,6 +54,9 @@ from dqpipe.learn.policy import (
 )
 from dqpipe.sim.cameras import CAMERA_NAMES
 
+if TYPE_CHECKING:
+    from dqpipe.learn.snapshots import SnapshotSet
+
 WARMUPS = ("random", "oracle", "policy")
 
 
@@ -75,6 +78,9 @@ class ImageSAC(SAC):
         overlap: collect the next rollout while this one's updates run (see the module docstring).
         critic_trains_encoder: the critic loss reaches the encoder (False: the critic reads detached features,
             and only the aux head's loss trains the encoder; ``sac.encoder: aux_only``).
+        aux_snapshots: labelled posed-scene frames (:class:`~dqpipe.learn.snapshots.SnapshotSet`) the aux loss is
+            computed on, a batch of them every update, instead of the replay batch (None). Not saved with the
+            model: the training stage collects them again (``sac.aux_snapshots``).
         bf16_buffer_images: store the replay buffer's images as bf16 (True), uint8 (False), or where the
             encoder computes in bf16 on the CPU (None: :func:`bf16_buffer_images`); the updates are the same.
 
@@ -96,6 +102,7 @@ class ImageSAC(SAC):
         overlap: bool = False,
         bf16_buffer_images: bool | None = None,
         critic_trains_encoder: bool = True,
+        aux_snapshots: SnapshotSet | None = None,
         **kwargs: Any,
     ):
         if warmup not in WARMUPS:
@@ -112,6 +119,7 @@ class ImageSAC(SAC):
         self.augment_pad = augment_pad
         self.bf16_buffer_images = bf16_buffer_images
         self.critic_trains_encoder = critic_trains_encoder
+        self.aux_snapshots = aux_snapshots
         super().__init__(policy, env, *args, **kwargs)  # type: ignore[arg-type]
 
     def _sample_action(self, learning_starts: int, action_noise=None, n_envs: int = 1):
@@ -176,7 +184,8 @@ class ImageSAC(SAC):
             self.synchronize()
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_background", "_behaviour_policy", "behaviour_generator"]
+        return [*super()._excluded_save_params(), "_background", "_behaviour_policy", "behaviour_generator",
+                "aux_snapshots"]
 
     def load_training_state(self, path: str) -> None:
         """Load everything ``save`` wrote that shapes the next update: the networks, the optimizers and
@@ -187,9 +196,10 @@ class ImageSAC(SAC):
             recursive_setattr(self, f"{name}.data", value.data)
 
     def _encode_batch(
-        self, obs_images: th.Tensor, next_images: th.Tensor, shift_pad: int = 0
+        self, obs_images: th.Tensor, next_images: th.Tensor, shift_pad: int = 0, obs_gradients: bool = True
     ) -> tuple[th.Tensor, th.Tensor]:
-        """Features of obs (with gradients into the encoder) and of next_obs (no gradients), each image once.
+        """Features of obs (with gradients into the encoder unless ``obs_gradients`` is False) and of next_obs
+        (no gradients), each image once.
 
         Args:
             shift_pad: random-shift the images here first (for buffers that do not augment while
@@ -199,7 +209,8 @@ class ImageSAC(SAC):
         if shift_pad > 0:
             images = random_shift(th.cat([obs_images, next_images], dim=0), shift_pad)
             obs_images, next_images = images[:batch], images[batch:]
-        features = self.policy.encode(obs_images)
+        with th.set_grad_enabled(obs_gradients):
+            features = self.policy.encode(obs_images)
         with th.no_grad():
             next_features = self.policy.encode(next_images)
         return features, next_features
@@ -243,11 +254,15 @@ class ImageSAC(SAC):
         self.policy.set_training_mode(True)
         shift_pad = self._buffer_shift_pad()
         ent_coef_losses, ent_coefs, actor_losses, critic_losses, aux_losses = [], [], [], [], []
+        critic_trains_encoder = getattr(self, "critic_trains_encoder", True)
+        snapshots = getattr(self, "aux_snapshots", None) if self.policy.aux_head is not None else None
         for gradient_step in range(gradient_steps):
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
             discounts = data.discounts if data.discounts is not None else self.gamma
             obs, next_obs = data.observations, data.next_observations
-            features, next_features = self._encode_batch(obs[IMAGES_KEY], next_obs[IMAGES_KEY], shift_pad)
+            # With snapshots and aux_only no loss reaches the encoder through the replay batch: no graph for it.
+            features, next_features = self._encode_batch(obs[IMAGES_KEY], next_obs[IMAGES_KEY], shift_pad,
+                                                         obs_gradients=critic_trains_encoder or snapshots is None)
 
             # Entropy coefficient, from the current actor's log-probabilities (as SB3 does).
             if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
@@ -273,13 +288,18 @@ class ImageSAC(SAC):
                 target_q = data.rewards + (1 - data.dones) * discounts * next_q
 
             # aux_only: the asymmetric critic has the true target; its loss would only pull the features around.
-            critic_features = features if getattr(self, "critic_trains_encoder", True) else features.detach()
+            critic_features = features if critic_trains_encoder else features.detach()
             current_q = self.critic(self.policy.critic_input(critic_features, obs), data.actions)
             critic_loss = 0.5 * sum(F.mse_loss(q, target_q) for q in current_q)
             assert isinstance(critic_loss, th.Tensor)
             critic_losses.append(critic_loss.item())
             encoder_loss = critic_loss
-            if self.policy.aux_head is not None:
+            if snapshots is not None:
+                posed = snapshots.sample(batch_size, self.augment_pad)
+                aux_loss = self.policy.aux_loss(self.policy.encode(posed[IMAGES_KEY]), posed)
+                aux_losses.append(aux_loss.item())
+                encoder_loss = critic_loss + self.aux_weight * aux_loss
+            elif self.policy.aux_head is not None:
                 aux_loss = self.policy.aux_loss(features, obs)
                 aux_losses.append(aux_loss.item())
                 encoder_loss = critic_loss + self.aux_weight * aux_loss

@@ -35,6 +35,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
@@ -45,9 +46,11 @@ from dqpipe.env import ReachEnv
 from dqpipe.evaluate import agent_policy, run_episodes, summarize_reach
 from dqpipe.io import write_json_atomic, write_text_atomic
 from dqpipe.learn.agent import make_agent
+from dqpipe.learn.snapshots import SnapshotPoses, SnapshotSet, collect_snapshots
 from dqpipe.task import episode_list
 
 STAGES = ("pretrain", "finetune")
+SNAPSHOT_STREAM = 13  # the posed scenes' seeds: apart from the training, validation and evaluation episodes
 EPISODE_FIELDS = ("step", "episode", "return", "length", "object_id", "table_contacts", "knock_overs", "ik_failures",
                   "linear_error_m", "angle_error_rad")
 
@@ -237,7 +240,23 @@ class TrainingRun:
             if self.init_replay_buffer is not None:
                 self.model.load_replay_buffer(str(self.init_replay_buffer))
         self.resumed = state is not None
+        self.snapshot_seconds = 0.0
+        if sac.aux_snapshots and self.model.policy.aux_head is not None:
+            self.model.aux_snapshots = self._collect_snapshots()
         return done_steps
+
+    def _collect_snapshots(self) -> SnapshotSet:
+        """The stage's posed scenes for the aux head (``sac.aux_snapshots``), drawn from the run's seed and the
+        stage (the same frames again on a resume), with the validation env (every validation resets it)."""
+        sac, scene = self.params.sac, self.params.scene
+        started = time.perf_counter()
+        seed = int(np.random.SeedSequence([self.params.seed, SNAPSHOT_STREAM, STAGES.index(self.stage)]).generate_state(1)[0])
+        specs = episode_list(seed, sac.aux_snapshots, self.object_ids, scene.spawn_center_xy_m, scene.spawn_half_extent_m)
+        snapshots = collect_snapshots(self.validation_env, specs, SnapshotPoses.from_sac(sac), np.random.default_rng(seed))
+        self.snapshot_seconds = time.perf_counter() - started
+        print(f"{self.stage}: {len(snapshots)} posed frames of {sac.aux_snapshots} scenes for the aux head "
+              f"({self.snapshot_seconds:.0f} s)", flush=True)
+        return snapshots
 
     def run(self) -> dict:
         done_steps = self.prepare()
@@ -276,7 +295,8 @@ class TrainingRun:
     def _wall_seconds(self) -> float:
         """Training wall time so far, earlier sessions' (up to the checkpoint resumed) included, seconds."""
         started = getattr(self, "_clock", (time.perf_counter(), 0))[0]
-        return self.wall_seconds_before + time.perf_counter() - started
+        # This session's snapshot collection is training time too (a resume collects them again).
+        return self.wall_seconds_before + getattr(self, "snapshot_seconds", 0.0) + time.perf_counter() - started
 
     def _validation_fields(self) -> list[str]:
         thresholds = [f"success_{round(t * 1000)}mm" for t in self.params.evaluate.success_thresholds_m]

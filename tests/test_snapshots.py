@@ -1,0 +1,56 @@
+"""Posed scenes for the aux head (sac.aux_snapshots): real frames of the real scene, and their use in training."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from dqpipe.env import ReachEnv, pose_features
+from dqpipe.errors import ConfigError
+from dqpipe.learn.snapshots import SnapshotPoses, collect_snapshots
+from dqpipe.task import episode_list
+
+
+def _rotation(features: np.ndarray) -> Rotation:
+    x, y = features[3:6], features[6:9]
+    return Rotation.from_matrix(np.stack([x, y, np.cross(x, y)], axis=1))
+
+
+def test_each_scene_is_its_object_placement_with_tcp_poses_about_its_target(small_params, scene_assets):
+    env = ReachEnv(params=small_params, object_ids=scene_assets.object_ids, scene_dir=scene_assets.scene_dir,
+                   objects_manifest=scene_assets.objects_manifest, privileged=True)
+    center, half = small_params.scene.spawn_center_xy_m, small_params.scene.spawn_half_extent_m
+    specs = episode_list(7, 4, scene_assets.object_ids, center, half)
+    poses = SnapshotPoses(frames_per_scene=3, yaw_offset_rad=1.0, position_noise_m=0.01, tilt_rad=0.05)
+    snapshots = collect_snapshots(env, specs, poses, np.random.default_rng(0))
+
+    assert 10 <= len(snapshots) <= 12 and snapshots.images.shape[1:] == (6, 32, 32)
+    targets = {}
+    for spec in specs:  # the targets the env gives each placement: the labels
+        env.reset(options={"episode": spec})
+        targets.setdefault(spec.object_id, []).append(pose_features(env.target_position, env.target_quat_xyzw))
+    home = np.asarray(small_params.env.home_tcp_xyz_m)
+    yaws = []
+    for i in range(len(snapshots)):
+        tcp, target = snapshots.tcp[i].numpy(), snapshots.target[i].numpy()
+        object_id = scene_assets.object_ids[snapshots.object_index[i]]
+        assert any(np.allclose(target, t, atol=1e-6) for t in targets[object_id])
+        # Between the target and home, within the noise (4 std, per axis).
+        along = np.clip(np.dot(tcp[:3] - target[:3], home - target[:3]) / np.sum((home - target[:3]) ** 2), 0, 1)
+        assert np.linalg.norm(tcp[:3] - (target[:3] + along * (home - target[:3]))) < 0.07
+        relative = (_rotation(target).inv() * _rotation(tcp)).as_rotvec()
+        yaws.append(relative[2])
+        assert np.linalg.norm(relative) < 1.0 + 4 * 0.05 * np.sqrt(3)
+    assert np.ptp(yaws) > 0.8  # the yaw offsets spread: the gripper's yaw does not give the target's away
+    grey = snapshots.images[:, 0].float()
+    assert (grey[0] - grey[-1]).abs().mean() > 1.0  # a new view each frame
+
+
+def test_snapshots_need_an_aux_head(base_params):
+    from dqpipe.config import params_from_dict
+
+    data = dataclasses.asdict(base_params)
+    data["sac"].update(aux_snapshots=100, encoder="critic")
+    with pytest.raises(ConfigError, match="sac.aux_snapshots=100 .* set sac.encoder to aux or aux_only"):
+        params_from_dict(data)
