@@ -384,7 +384,7 @@ def test_run_table_has_one_row_per_run_from_its_metrics(tmp_path):
     assert rows[0]["reward_form"] == "eq9" and rows[0]["steps"] == str(201 + 101)
     assert rows[0]["pretrain_object"] == TRAIN_OBJECTS[1] and rows[0]["finetune_keeps_buffer"] in ("True", "False")
     assert float(rows[0]["gamma"]) == pytest.approx(0.99) and float(rows[0]["error_cost"]) == 0.0
-    assert rows[0]["encoder"] == "critic" and rows[0]["aux_frame"] == ""  # no aux head, no frame
+    assert rows[0]["encoder"] == "critic" and rows[0]["aux_frame"] == rows[0]["aux_snapshots"] == ""  # no aux head
     assert rows[0]["encoder_pool"] == "flatten"  # the default before the param existed
     assert rows[0]["warmup_yaw_offset_rad"] == ""  # random warm-up: no demonstrations to turn
     assert float(rows[0]["wall_time_s"]) == 2 * 100.0 + 12.5  # both stages' every session, and evaluation

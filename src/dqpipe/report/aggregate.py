@@ -169,7 +169,8 @@ def build_aggregate(runs: Sequence[RunMetrics], out_dir: Path, *, smoothing_wind
 
 
 RUN_TABLE_COLUMNS = (
-    "run", "reward", "reward_form", "encoder", "aux_frame", "encoder_pool", "warmup_yaw_offset_rad", "seed", "steps",
+    "run", "reward", "reward_form", "encoder", "aux_frame", "aux_snapshots", "encoder_pool", "warmup_yaw_offset_rad",
+    "seed", "steps",
     "pretrain_object", "finetune_keeps_buffer", "gamma", "error_cost",
     "linear_error_m", "angle_error_rad", "success_20mm", "grasp_success",
     "blind_linear_error_m", "blind_angle_error_rad", "do_nothing_linear_error_m", "oracle_linear_error_m",
@@ -205,6 +206,7 @@ def run_table_row(run_dir: Path) -> dict:
         "run": run_dir.name, "reward": raw["reward"], "reward_form": raw.get("reward_form", "eq9"),
         "encoder": encoder, "seed": raw.get("seed"),
         "aux_frame": sac.get("aux_frame", "base") if encoder in ("aux", "aux_only") else "",
+        "aux_snapshots": int(sac.get("aux_snapshots", 0)) if encoder in ("aux", "aux_only") else "",
         "encoder_pool": sac.get("encoder_pool", "flatten"),
         "warmup_yaw_offset_rad": float(sac.get("warmup_yaw_offset_rad", 0.0)) if sac.get("warmup") == "oracle" else "",
         "steps": sum(int(s["steps"]) for s in summaries),
