@@ -2,7 +2,8 @@
 # head that locates the target in the TCP's frame (read by the actor; the asymmetric critic reads detached
 # features), pre-training on all ten training objects, oracle demonstrations as the warm-up, one update per env
 # step, a smaller initial entropy coefficient, fine-tuning that keeps the pre-training replay buffer, and a
-# per-step cost of the remaining error (without it pre-training collapsed: see src/dqpipe/rewards.py).
+# per-step cost of the remaining error (without it pre-training collapsed: see src/dqpipe/rewards.py), and an aux
+# head trained on posed scenes (src/dqpipe/learn/snapshots.py) so that it cannot memorise the episodes' yaws.
 # Apply after a budget profile: `python -m dqpipe.profile short learn`.
 # Every key here exists in params.yaml. Short-budget evidence for each choice: results/short-budget/table.csv.
 reward_form: progress
@@ -28,6 +29,8 @@ sac:
   train_freq: 1
   encoder: aux_only                  # with the critic's gradient too (aux), the aux loss on ten objects stayed 3-4x higher
   aux_frame: tcp                     # seeds 1, 2: 0.025 / 0.029 m, grasp 0.82 / 0.78 (base frame: 0.028 / 0.033 m, 0.80 / 0.64)
+  aux_snapshots: 6000                # the aux head learns from 6 000 posed scenes per stage, not the replay batch: seeds 1, 2
+                                     # 0.492 / 0.514 rad, 0.030 / 0.040 m (replay batch: 0.781 / 0.718 rad, 0.025 / 0.029 m)
   warmup: oracle
   initial_ent_coef: 0.1
 finetune:
