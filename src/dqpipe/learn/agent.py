@@ -255,7 +255,7 @@ class ImageSAC(SAC):
         shift_pad = self._buffer_shift_pad()
         ent_coef_losses, ent_coefs, actor_losses, critic_losses, aux_losses = [], [], [], [], []
         critic_trains_encoder = getattr(self, "critic_trains_encoder", True)
-        snapshots = getattr(self, "aux_snapshots", None) if self.policy.aux_head is not None else None
+        snapshots = self.aux_snapshots if self.policy.aux_head is not None else None
         for gradient_step in range(gradient_steps):
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
             discounts = data.discounts if data.discounts is not None else self.gamma
@@ -294,13 +294,13 @@ class ImageSAC(SAC):
             assert isinstance(critic_loss, th.Tensor)
             critic_losses.append(critic_loss.item())
             encoder_loss = critic_loss
-            if snapshots is not None:
-                posed = snapshots.sample(batch_size, self.augment_pad)
-                aux_loss = self.policy.aux_loss(self.policy.encode(posed[IMAGES_KEY]), posed)
-                aux_losses.append(aux_loss.item())
-                encoder_loss = critic_loss + self.aux_weight * aux_loss
-            elif self.policy.aux_head is not None:
-                aux_loss = self.policy.aux_loss(features, obs)
+            if self.policy.aux_head is not None:
+                if snapshots is None:
+                    aux_features, aux_obs = features, obs
+                else:
+                    aux_obs = snapshots.sample(batch_size, self.augment_pad)
+                    aux_features = self.policy.encode(aux_obs[IMAGES_KEY])
+                aux_loss = self.policy.aux_loss(aux_features, aux_obs)
                 aux_losses.append(aux_loss.item())
                 encoder_loss = critic_loss + self.aux_weight * aux_loss
             self.critic.optimizer.zero_grad()

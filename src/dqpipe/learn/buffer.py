@@ -89,6 +89,30 @@ def bf16_bits_to_uint8(bits: np.ndarray) -> np.ndarray:
     return (bits.astype(np.uint32) << 16).view(np.float32).astype(np.uint8)
 
 
+def gather_shifted(store: np.ndarray, inds: np.ndarray, shifts: np.ndarray | None) -> np.ndarray:
+    """(B, H, W, C) images ``store[inds]`` of a (N, H, W, C) array; with ``shifts`` (2, B) = (dy, dx) pixels,
+    image i is ``store[inds[i]]`` moved by (dy, dx) with edge replication:
+    out[y, x] = store[clip(y + dy), clip(x + dx)] (the DrQ shift as slice copies, no padded pass)."""
+    if shifts is None:
+        return store[inds]
+    _, h, w, _ = store.shape
+    out = np.empty((len(inds), *store.shape[1:]), dtype=store.dtype)
+    for i, (slot, dy, dx) in enumerate(zip(inds.tolist(), shifts[0].tolist(), shifts[1].tolist())):
+        # Rows y0:y1 of the output have a source row; the rest replicate the nearest edge row.
+        y0, y1, x0, x1 = max(0, -dy), min(h, h - dy), max(0, -dx), min(w, w - dx)
+        dst = out[i]
+        dst[y0:y1, x0:x1] = store[slot, y0 + dy : y1 + dy, x0 + dx : x1 + dx]
+        if x0 > 0:
+            dst[y0:y1, :x0] = dst[y0:y1, x0 : x0 + 1]
+        if x1 < w:
+            dst[y0:y1, x1:] = dst[y0:y1, x1 - 1 : x1]
+        if y0 > 0:
+            dst[:y0] = dst[y0 : y0 + 1]
+        if y1 < h:
+            dst[y1:] = dst[y1 - 1 : y1]
+    return out
+
+
 class CompactDictReplayBuffer(DictReplayBuffer):
     """SB3-compatible Dict replay buffer storing each observation once (see the module docstring).
 
@@ -287,27 +311,8 @@ class CompactDictReplayBuffer(DictReplayBuffer):
         return self._get_samples(inds, env=env, shifts=shifts)
 
     def _gather_images(self, key: str, inds: np.ndarray, shifts: np.ndarray | None) -> np.ndarray:
-        """(B, H, W, C) images of slots ``inds``; with ``shifts`` (2, B) = (dy, dx) pixels, image i is
-        ``stored[inds[i]]`` moved by (dy, dx) with edge replication: out[y, x] = stored[clip(y + dy), clip(x + dx)]."""
-        store = self.observations[key]
-        if shifts is None:
-            return store[inds]
-        _, h, w, _ = store.shape
-        out = np.empty((len(inds), *store.shape[1:]), dtype=store.dtype)
-        for i, (slot, dy, dx) in enumerate(zip(inds.tolist(), shifts[0].tolist(), shifts[1].tolist())):
-            # Rows y0:y1 of the output have a source row; the rest replicate the nearest edge row.
-            y0, y1, x0, x1 = max(0, -dy), min(h, h - dy), max(0, -dx), min(w, w - dx)
-            dst = out[i]
-            dst[y0:y1, x0:x1] = store[slot, y0 + dy : y1 + dy, x0 + dx : x1 + dx]
-            if x0 > 0:
-                dst[y0:y1, :x0] = dst[y0:y1, x0 : x0 + 1]
-            if x1 < w:
-                dst[y0:y1, x1:] = dst[y0:y1, x1 - 1 : x1]
-            if y0 > 0:
-                dst[:y0] = dst[y0 : y0 + 1]
-            if y1 < h:
-                dst[y1:] = dst[y1 - 1 : y1]
-        return out
+        """(B, H, W, C) images of slots ``inds``, shifted as :func:`gather_shifted` says."""
+        return gather_shifted(self.observations[key], inds, shifts)
 
     def _get_samples(  # type: ignore[override]
         self, batch_inds: np.ndarray, env: VecNormalize | None = None, shifts: np.ndarray | None = None

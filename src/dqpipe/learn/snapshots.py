@@ -20,7 +20,9 @@ import torch as th
 from scipy.spatial.transform import Rotation
 
 from dqpipe.env import ReachEnv, pose_features
-from dqpipe.learn.policy import IMAGES_KEY, random_shift
+from dqpipe.errors import ConfigError
+from dqpipe.learn.buffer import gather_shifted
+from dqpipe.learn.policy import IMAGES_KEY
 from dqpipe.task import EpisodeSpec
 
 
@@ -48,7 +50,8 @@ class SnapshotPoses:
 
 @dataclasses.dataclass
 class SnapshotSet:
-    """Labelled frames: uint8 (N, 6, H, W) images, float32 (N, 9) TCP and target pose features
+    """Labelled frames: uint8 (N, 6, H, W) images (best a view of channels-last memory, as the replay buffer
+    keeps them: the encoder's convolutions want that order), float32 (N, 9) TCP and target pose features
     (:func:`dqpipe.env.pose_features`), int (N,) index of the object in the env's ``object_ids``."""
 
     images: th.Tensor
@@ -60,9 +63,12 @@ class SnapshotSet:
         return len(self.tcp)
 
     def sample(self, batch_size: int, shift_pad: int) -> dict[str, th.Tensor]:
-        """A random batch (torch's RNG) as an observation dict, images DrQ-shifted by up to ``shift_pad`` px."""
+        """A random batch (torch's RNG) as an observation dict, images DrQ-shifted by up to ``shift_pad`` px
+        while gathering them (the replay buffer's :func:`~dqpipe.learn.buffer.gather_shifted`)."""
         index = th.randint(0, len(self), (batch_size,))
-        return {IMAGES_KEY: random_shift(self.images[index], shift_pad), "tcp": self.tcp[index],
+        shifts = (th.randint(0, 2 * shift_pad + 1, (2, batch_size)) - shift_pad).numpy() if shift_pad > 0 else None
+        images = gather_shifted(self.images.permute(0, 2, 3, 1).numpy(), index.numpy(), shifts)
+        return {IMAGES_KEY: th.from_numpy(images).permute(0, 3, 1, 2), "tcp": self.tcp[index],
                 "target": self.target[index]}
 
 
@@ -72,8 +78,6 @@ def collect_snapshots(env: ReachEnv, specs: list[EpisodeSpec], poses: SnapshotPo
     between the target and home (nearer the target more often: the share of the way home is uniform
     squared), turned and tilted as ``poses`` says, and render each. Poses out of the arm's reach are
     skipped. Leaves ``env`` mid-scene: reset it before stepping."""
-    from dqpipe.errors import ConfigError
-
     images, tcp, target, objects = [], [], [], []
     home = np.asarray(env.cfg.home_tcp_xyz_m, dtype=np.float64)
     floor = env.robot.table_top_base_z_m + env.cfg.min_tcp_height_m
@@ -98,5 +102,6 @@ def collect_snapshots(env: ReachEnv, specs: list[EpisodeSpec], poses: SnapshotPo
             objects.append(env.object_ids.index(spec.object_id))
     if not images:
         raise ConfigError("no snapshot pose was within the arm's reach: check sac.aux_snapshot_* and env.home_tcp_xyz_m")
-    return SnapshotSet(th.as_tensor(np.stack(images)), th.as_tensor(np.stack(tcp)), th.as_tensor(np.stack(target)),
-                       np.asarray(objects))
+    channels_last = np.ascontiguousarray(np.stack(images).transpose(0, 2, 3, 1))
+    return SnapshotSet(th.from_numpy(channels_last).permute(0, 3, 1, 2), th.as_tensor(np.stack(tcp)),
+                       th.as_tensor(np.stack(target)), np.asarray(objects))

@@ -170,6 +170,7 @@ class TrainingRun:
         self.best: dict | None = None
         self.last_validated: int | None = None
         self.wall_seconds_before = 0.0  # training wall time of earlier sessions, up to the checkpoint resumed
+        self.snapshot_seconds = 0.0  # this session's posed-scene collection (sac.aux_snapshots)
 
     def _set_aside_stale_run(self) -> None:
         """Move a previous run's outputs to ``<run_dir>.stale/`` (one generation kept) instead of deleting
@@ -240,7 +241,6 @@ class TrainingRun:
             if self.init_replay_buffer is not None:
                 self.model.load_replay_buffer(str(self.init_replay_buffer))
         self.resumed = state is not None
-        self.snapshot_seconds = 0.0
         if sac.aux_snapshots and self.model.policy.aux_head is not None:
             self.model.aux_snapshots = self._collect_snapshots()
         return done_steps
@@ -296,7 +296,7 @@ class TrainingRun:
         """Training wall time so far, earlier sessions' (up to the checkpoint resumed) included, seconds."""
         started = getattr(self, "_clock", (time.perf_counter(), 0))[0]
         # This session's snapshot collection is training time too (a resume collects them again).
-        return self.wall_seconds_before + getattr(self, "snapshot_seconds", 0.0) + time.perf_counter() - started
+        return self.wall_seconds_before + self.snapshot_seconds + time.perf_counter() - started
 
     def _validation_fields(self) -> list[str]:
         thresholds = [f"success_{round(t * 1000)}mm" for t in self.params.evaluate.success_thresholds_m]
