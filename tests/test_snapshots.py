@@ -54,3 +54,24 @@ def test_snapshots_need_an_aux_head(base_params):
     data["sac"].update(aux_snapshots=100, encoder="critic")
     with pytest.raises(ConfigError, match="sac.aux_snapshots=100 .* set sac.encoder to aux or aux_only"):
         params_from_dict(data)
+
+
+def test_saved_snapshots_come_back_whole_and_only_for_their_key(tmp_path):
+    import torch
+
+    from dqpipe.learn.snapshots import SnapshotSet
+
+    rng = np.random.default_rng(3)
+    channels_last = rng.integers(0, 256, (5, 8, 8, 6), dtype=np.uint8)
+    original = SnapshotSet(torch.from_numpy(channels_last).permute(0, 3, 1, 2),
+                           torch.as_tensor(rng.normal(size=(5, 9)).astype(np.float32)),
+                           torch.as_tensor(rng.normal(size=(5, 9)).astype(np.float32)), np.arange(5) % 2)
+    path = tmp_path / "snapshots.npz"
+    original.save(path, "run-a")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["snapshots.npz"]  # no partial file left
+    loaded = SnapshotSet.load(path, "run-a")
+    for field in ("images", "tcp", "target"):
+        assert torch.equal(getattr(loaded, field), getattr(original, field)), field
+    assert loaded.images.permute(0, 2, 3, 1).is_contiguous()  # channels-last memory, as the sampler wants
+    assert np.array_equal(loaded.object_index, original.object_index)
+    assert SnapshotSet.load(path, "run-b") is None and SnapshotSet.load(tmp_path / "none.npz", "run-a") is None

@@ -3,6 +3,7 @@
 import csv
 import dataclasses
 import json
+import signal
 import subprocess
 import sys
 import time
@@ -127,6 +128,48 @@ TrainingRun(params, "pretrain", RunPaths(Path({str(tmp_path / 'run')!r}), Path({
     assert summary["wall_seconds"] == pytest.approx(killed_state["wall_seconds"] + summary["wall_seconds_this_session"], abs=0.2)
     steps = [int(line.split(",")[0]) for line in (tmp_path / "metrics" / "validation.csv").read_text().splitlines()[1:]]
     assert steps == sorted(set(steps)) and steps[-1] >= 240  # no duplicate validations after the resume
+
+
+def test_sigterm_stops_a_run_at_an_episode_end_with_a_checkpoint_it_resumes_from(tiny_params, scene_assets, tmp_path):
+    """A real SIGTERM between validations: the stage saves a checkpoint at the episode's end and exits 130 with
+    one line; the re-run continues from that step, not from the last validation."""
+    params = dataclasses.replace(tiny_params, pretrain=dataclasses.replace(tiny_params.pretrain, steps=400, eval_every=400))
+    params_file = tmp_path / "params.json"
+    params_file.write_text(json.dumps(dataclasses.asdict(params)))
+    script = f"""
+import json, sys
+from pathlib import Path
+from dqpipe.cli import exit_status
+from dqpipe.config import params_from_dict
+from dqpipe.learn.train import RunPaths, TrainingRun
+params = params_from_dict(json.loads(Path({str(params_file)!r}).read_text()))
+sys.exit(exit_status(lambda: TrainingRun(params, "pretrain", RunPaths(Path({str(tmp_path / 'run')!r}), Path({str(tmp_path / 'metrics')!r})),
+            scene_dir=Path({str(scene_assets.scene_dir)!r}), objects_manifest=Path({str(scene_assets.objects_manifest)!r}),
+            progress_bar=False).run()))
+"""
+    episodes = tmp_path / "run" / "tb"
+    process = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not episodes.exists() and process.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(2.0)  # some episodes into the run, before its first validation at step 400
+    process.send_signal(signal.SIGTERM)
+    out, err = process.communicate(timeout=120)
+    assert process.returncode == 130, err[-2000:]
+    state = json.loads((tmp_path / "run" / "checkpoint" / "state.json").read_text())
+    stopped_at = state["steps"]
+    assert 0 < stopped_at < 400 and stopped_at % params.env.max_steps == 0, stopped_at
+    assert err.strip().splitlines()[-1] == (f"stopped: pretrain stopped by SIGTERM at step {stopped_at} of 400, its "
+                                            "checkpoint saved: re-run the stage to continue")
+    logged = [int(row["step"]) for row in csv.DictReader((tmp_path / "metrics" / "episodes.csv").open())]
+    assert logged and logged[-1] == stopped_at  # the episodes up to the stop are logged, none after it
+    finished = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert finished.returncode == 0, finished.stderr[-2000:]
+    assert f"resuming from the checkpoint at step {stopped_at}" in finished.stdout
+    summary = json.loads((tmp_path / "metrics" / "summary.json").read_text())
+    assert summary["steps"] >= 400 and summary["resumed_from_step"] == stopped_at
+    logged = [int(row["step"]) for row in csv.DictReader((tmp_path / "metrics" / "episodes.csv").open())]
+    assert logged == sorted(set(logged)) and logged[-1] >= 400
 
 
 def _parameters(model) -> dict:
@@ -264,8 +307,18 @@ def test_a_run_with_snapshots_trains_its_aux_head_on_the_stage_s_posed_scenes(ti
     snapshots = training.model.aux_snapshots
     assert 4 <= len(snapshots) <= 6 and "posed frames of 3 scenes" in capsys.readouterr().out
     assert set(snapshots.object_index) <= set(range(len(params.objects.pretrain)))
+    assert not training.snapshot_cache.exists()  # a finished stage keeps no posed scenes for DVC to store
     again = TrainingRun(params, "pretrain", paths, scene_dir=scene_assets.scene_dir,
                         objects_manifest=scene_assets.objects_manifest, progress_bar=False)
     again.prepare()
+    assert "rendered" in capsys.readouterr().out and again.snapshot_cache.exists()
     assert torch.equal(again.model.aux_snapshots.images, snapshots.images)
     assert torch.equal(again.model.aux_snapshots.target, snapshots.target)
+    # A session killed before its first checkpoint left the scenes: the next one reads them, renders nothing.
+    cached = TrainingRun(params, "pretrain", paths, scene_dir=scene_assets.scene_dir,
+                         objects_manifest=scene_assets.objects_manifest, progress_bar=False)
+    cached.prepare()
+    assert f"read from {cached.snapshot_cache}" in capsys.readouterr().out
+    for field in ("images", "tcp", "target"):
+        assert torch.equal(getattr(cached.model.aux_snapshots, field), getattr(snapshots, field)), field
+    assert np.array_equal(cached.model.aux_snapshots.object_index, snapshots.object_index)

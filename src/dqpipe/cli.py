@@ -8,21 +8,24 @@ from collections.abc import Callable
 from pathlib import Path
 
 from dqpipe.config import Params, load_params
-from dqpipe.errors import DqpipeError
+from dqpipe.errors import DqpipeError, RunStopped
 
 
 def exit_status(action: Callable[[], None]) -> int:
     """Run ``action`` and turn the errors a user can fix into an exit status.
 
     A :class:`DqpipeError` (bad params, missing assets, no network, ...) prints one line,
-    ``error: ...``, and returns 2; a Ctrl-C returns 130. Anything else is a bug and keeps its
-    traceback.
+    ``error: ...``, and returns 2; a training stage stopped by a signal (its checkpoint saved) or a
+    Ctrl-C elsewhere returns 130. Anything else is a bug and keeps its traceback.
     """
     try:
         action()
     except DqpipeError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except RunStopped as exc:
+        print(f"stopped: {exc}", file=sys.stderr)
+        return 130
     except KeyboardInterrupt:
         print("interrupted: finished outputs are kept; re-run to continue", file=sys.stderr)
         return 130

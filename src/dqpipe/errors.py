@@ -15,3 +15,8 @@ class ConfigError(DqpipeError):
 
 class AssetError(DqpipeError):
     """A missing, unreachable or corrupt asset."""
+
+
+class RunStopped(Exception):
+    """A training stage stopped on request (SIGTERM or Ctrl-C) after saving a checkpoint: not an error, but not
+    a finished stage either. Stage entry points print its one line and exit with status 130."""

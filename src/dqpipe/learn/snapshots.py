@@ -14,6 +14,8 @@ Poses in the robot base frame: positions in metres, quaternions (x, y, z, w), an
 from __future__ import annotations
 
 import dataclasses
+import os
+from pathlib import Path
 
 import numpy as np
 import torch as th
@@ -61,6 +63,29 @@ class SnapshotSet:
 
     def __len__(self) -> int:
         return len(self.tcp)
+
+    def save(self, path: Path, key: str) -> None:
+        """Write to ``path`` (an uncompressed ``.npz``, written whole or not at all), labelled with ``key``
+        (what the frames were drawn from): :meth:`load` gives them back only for the same key."""
+        path = Path(path)
+        partial = path.with_name(path.name + ".partial")
+        with partial.open("wb") as handle:
+            np.savez(handle, key=np.asarray(key), images=self.images.permute(0, 2, 3, 1).numpy(),
+                     tcp=self.tcp.numpy(), target=self.target.numpy(), object_index=self.object_index)
+        os.replace(partial, path)
+
+    @classmethod
+    def load(cls, path: Path, key: str) -> "SnapshotSet | None":
+        """The set :meth:`save` wrote to ``path`` with ``key``; None if there is none, or it has another key."""
+        path = Path(path)
+        if not path.exists():
+            return None
+        with np.load(path) as saved:
+            if str(saved["key"]) != key:
+                return None
+            channels_last = saved["images"]
+            return cls(th.from_numpy(channels_last).permute(0, 3, 1, 2), th.from_numpy(saved["tcp"]),
+                       th.from_numpy(saved["target"]), saved["object_index"])
 
     def sample(self, batch_size: int, shift_pad: int) -> dict[str, th.Tensor]:
         """A random batch (torch's RNG) as an observation dict, images DrQ-shifted by up to ``shift_pad`` px

@@ -31,7 +31,9 @@ import functools
 import hashlib
 import json
 import shutil
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -43,6 +45,7 @@ from stable_baselines3.common.vec_env import SubprocVecEnv
 
 from dqpipe.config import Params
 from dqpipe.env import ReachEnv
+from dqpipe.errors import RunStopped
 from dqpipe.evaluate import agent_policy, run_episodes, summarize_reach
 from dqpipe.io import write_json_atomic, write_text_atomic
 from dqpipe.learn.agent import make_agent
@@ -142,6 +145,7 @@ class _TrainingCallback(BaseCallback):
                 })
         if self.num_timesteps % self.run.section.eval_every == 0:
             self.validation_due = True
+        self.episode_ended = bool(np.any(self.locals["dones"]))
         return True
 
     def _on_rollout_end(self) -> None:
@@ -153,6 +157,13 @@ class _TrainingCallback(BaseCallback):
             self.model.synchronize()  # overlapped updates finish, their rollout's transitions are stored
             pending = self.num_timesteps > self.model.learning_starts
             self.run.validate_and_checkpoint(self.num_timesteps, update_pending=pending)
+        # A stop waits for an episode's end: a resume starts with a fresh episode, as after any checkpoint.
+        if self.run.stop_signal is not None and getattr(self, "episode_ended", False):
+            self.model.synchronize()
+            if self.run.last_checkpoint != self.num_timesteps:
+                self.run.checkpoint(self.num_timesteps, update_pending=self.num_timesteps > self.model.learning_starts)
+            raise RunStopped(f"{self.run.stage} stopped by {self.run.stop_signal} at step {self.num_timesteps} of "
+                             f"{self.run.section.steps}, its checkpoint saved: re-run the stage to continue")
 
 
 class TrainingRun:
@@ -171,6 +182,8 @@ class TrainingRun:
         self.last_validated: int | None = None
         self.wall_seconds_before = 0.0  # training wall time of earlier sessions, up to the checkpoint resumed
         self.snapshot_seconds = 0.0  # this session's posed-scene collection (sac.aux_snapshots)
+        self.last_checkpoint: int | None = None
+        self.stop_signal: str | None = None  # set by SIGTERM or Ctrl-C: checkpoint and stop at the episode's end
 
     def _set_aside_stale_run(self) -> None:
         """Move a previous run's outputs to ``<run_dir>.stale/`` (one generation kept) instead of deleting
@@ -216,6 +229,9 @@ class TrainingRun:
             learning_starts=self.params.finetune.warmup_steps if continuing else None,
             warmup=self.params.finetune.warmup if continuing else None,
         )
+        # Read before a stale run is set aside: posed scenes collected by a session killed before its first
+        # checkpoint are kept too (the key is the run's fingerprint).
+        cached_snapshots = SnapshotSet.load(self.snapshot_cache, self.fingerprint) if sac.aux_snapshots else None
         if state is None:
             self._set_aside_stale_run()
         self.paths.run_dir.mkdir(parents=True, exist_ok=True)
@@ -242,23 +258,58 @@ class TrainingRun:
                 self.model.load_replay_buffer(str(self.init_replay_buffer))
         self.resumed = state is not None
         if sac.aux_snapshots and self.model.policy.aux_head is not None:
-            self.model.aux_snapshots = self._collect_snapshots()
+            self.model.aux_snapshots = self._collect_snapshots(cached_snapshots)
         return done_steps
 
-    def _collect_snapshots(self) -> SnapshotSet:
+    @property
+    def snapshot_cache(self) -> Path:
+        """The stage's posed scenes, kept until the stage finishes: a resume reads them instead of collecting
+        them again (the paper budget's 6 000 scenes take 10-20 min to render)."""
+        return self.paths.run_dir / "snapshots.npz"
+
+    def _collect_snapshots(self, cached: SnapshotSet | None) -> SnapshotSet:
         """The stage's posed scenes for the aux head (``sac.aux_snapshots``), drawn from the run's seed and the
-        stage (the same frames again on a resume), with the validation env (every validation resets it)."""
+        stage (the same frames again on a resume), with the validation env (every validation resets it);
+        ``cached``: the same scenes, saved by an earlier session of this run."""
         sac, scene = self.params.sac, self.params.scene
         started = time.perf_counter()
-        seed = int(np.random.SeedSequence([self.params.seed, SNAPSHOT_STREAM, STAGES.index(self.stage)]).generate_state(1)[0])
-        specs = episode_list(seed, sac.aux_snapshots, self.object_ids, scene.spawn_center_xy_m, scene.spawn_half_extent_m)
-        snapshots = collect_snapshots(self.validation_env, specs, SnapshotPoses.from_sac(sac), np.random.default_rng(seed))
+        snapshots = cached
+        if snapshots is None:
+            seed = int(np.random.SeedSequence([self.params.seed, SNAPSHOT_STREAM, STAGES.index(self.stage)]).generate_state(1)[0])
+            specs = episode_list(seed, sac.aux_snapshots, self.object_ids, scene.spawn_center_xy_m, scene.spawn_half_extent_m)
+            snapshots = collect_snapshots(self.validation_env, specs, SnapshotPoses.from_sac(sac), np.random.default_rng(seed))
+            snapshots.save(self.snapshot_cache, self.fingerprint)
         self.snapshot_seconds = time.perf_counter() - started
+        source = "rendered" if cached is None else f"read from {self.snapshot_cache}"
         print(f"{self.stage}: {len(snapshots)} posed frames of {sac.aux_snapshots} scenes for the aux head "
-              f"({self.snapshot_seconds:.0f} s)", flush=True)
+              f"({source} in {self.snapshot_seconds:.0f} s)", flush=True)
         return snapshots
 
     def run(self) -> dict:
+        handlers = self._stop_on_signals()
+        try:
+            return self._run()
+        finally:
+            for signum, handler in handlers.items():
+                signal.signal(signum, handler)
+
+    def _stop_on_signals(self) -> dict:
+        """SIGTERM or Ctrl-C asks the run to stop at the end of the current episode with a checkpoint (a second
+        one acts at once, as it would have). Returns the handlers replaced, to restore."""
+        if threading.current_thread() is not threading.main_thread():
+            return {}
+
+        def request_stop(signum, frame):
+            self.stop_signal = signal.Signals(signum).name
+            for replaced_signum, handler in replaced.items():
+                signal.signal(replaced_signum, handler)
+            print(f"{self.stage}: {self.stop_signal}: stopping at the end of this episode, after a checkpoint "
+                  f"(send it again to stop at once)", flush=True)
+
+        replaced = {signum: signal.signal(signum, request_stop) or signal.SIG_DFL for signum in (signal.SIGTERM, signal.SIGINT)}
+        return dict(replaced)
+
+    def _run(self) -> dict:
         done_steps = self.prepare()
         env = self.env
         self.episodes = []
@@ -280,6 +331,7 @@ class TrainingRun:
             self.validate_and_checkpoint(self.model.num_timesteps)
         self._flush_episodes()
         self.model.save(str(self.paths.run_dir / "final_model.zip"))
+        self.snapshot_cache.unlink(missing_ok=True)  # a finished stage resumes nothing; DVC need not store 1 GB
         summary = {
             "stage": self.stage, "steps": int(self.model.num_timesteps), "episodes": self.episode_count,
             "wall_seconds_this_session": round(time.perf_counter() - started, 1),
@@ -330,11 +382,23 @@ class TrainingRun:
         self.last_validated = step
         result = self.validate(step)
         self.validation_log.append(result)
-        self._flush_episodes()
         if self._better(result, self.best):
             self.best = result
             self.model.save(str(self.paths.run_dir / "best_model.zip"))
             write_json_atomic(self.paths.run_dir / "best.json", result)
+        self.checkpoint(step, update_pending)
+        started, first_step = getattr(self, "_clock", (time.perf_counter(), step))
+        rate = (step - first_step) / max(time.perf_counter() - started, 1e-9)
+        eta = (self.section.steps - step) / rate if rate > 0 else float("nan")
+        print(f"{self.stage}: step {step}/{self.section.steps} ({rate:.1f} steps/s, ETA {eta / 60:.0f} min): "
+              f"validation success_pose {result['success_pose']:.2f}, "
+              f"final error {result['linear_error_m'] * 1000:.1f} mm / {result['angle_error_rad']:.3f} rad", flush=True)
+
+    def checkpoint(self, step: int, update_pending: bool = False) -> None:
+        """Save what a resume needs (weights, optimizers, replay buffer, RNGs, logs) at ``step``: at a rollout's
+        end, ``update_pending`` if SB3 updates after it."""
+        self._flush_episodes()
+        self.last_checkpoint = step
         checkpoint = self.paths.checkpoint_dir
         checkpoint.mkdir(parents=True, exist_ok=True)
         # The state file is written last: a checkpoint without it is not resumed.
@@ -348,12 +412,6 @@ class TrainingRun:
             "update_pending": update_pending,
             "wall_seconds": self._wall_seconds(),
         })
-        started, first_step = getattr(self, "_clock", (time.perf_counter(), step))
-        rate = (step - first_step) / max(time.perf_counter() - started, 1e-9)
-        eta = (self.section.steps - step) / rate if rate > 0 else float("nan")
-        print(f"{self.stage}: step {step}/{self.section.steps} ({rate:.1f} steps/s, ETA {eta / 60:.0f} min): "
-              f"validation success_pose {result['success_pose']:.2f}, "
-              f"final error {result['linear_error_m'] * 1000:.1f} mm / {result['angle_error_rad']:.3f} rad", flush=True)
 
 
 def make_env(params: Params, object_ids, scene_dir: Path, objects_manifest: Path) -> ReachEnv:
