@@ -245,6 +245,21 @@ def test_aggregate_cli_writes_report_json_and_figures(tmp_path, capsys):
     assert set(group["figures"]) == {"table_iii", "grasp_success", "training_reward"}
     for name in group["figures"].values():
         assert_png(out / "figures" / name)
+    # The report's folder may hold the runs and the videos too (results/paper-budget/): a rebuild leaves them
+    # alone, replaces its own figures whole and links the videos.
+    (out / "figures" / "stale.png").write_bytes(b"")
+    (out / "table.csv").write_text("kept\n")
+    videos = out / "videos" / "eq9"
+    videos.mkdir(parents=True)
+    from PIL import Image
+    Image.new("RGB", (8, 8)).save(videos / "episode0_x_dq_vs_euler.gif")
+    assert main(["aggregate", "--runs", *map(str, dirs), "--out", str(out), "--videos", str(out / "videos")]) == 0
+    assert (out / "table.csv").read_text() == "kept\n" and not (out / "figures" / "stale.png").exists()
+    text = (out / "report.md").read_text()
+    assert "## Evaluation videos" in text and "![videos/eq9/episode0_x_dq_vs_euler.gif](videos/eq9/episode0_x_dq_vs_euler.gif)" in text
+    assert json.loads((out / "aggregate.json").read_text())["videos"] == ["videos/eq9/episode0_x_dq_vs_euler.gif"]
+    assert main(["aggregate", "--runs", *map(str, dirs), "--out", str(out), "--videos", str(tmp_path / "none")]) == 2
+    assert "videos folder" in capsys.readouterr().err
     # A run folder without metrics: one line naming the stage, exit status 2.
     (tmp_path / "empty").mkdir()
     assert main(["aggregate", "--runs", str(tmp_path / "empty"), "--out", str(out)]) == 2

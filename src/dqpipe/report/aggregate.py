@@ -4,6 +4,7 @@ a band) and the one-row-per-run table."""
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -12,7 +13,7 @@ import yaml
 
 from dqpipe.config import REWARD_LABELS
 from dqpipe.errors import AssetError, DqpipeError
-from dqpipe.io import atomic_dir, write_json_atomic
+from dqpipe.io import atomic_dir, write_json_atomic, write_text_atomic
 from dqpipe.report.configurations import group_runs
 from dqpipe.report.figures import (
     FIGURES,
@@ -89,9 +90,22 @@ def verdict_markdown(label: str, comparison: Mapping) -> str:
     return f"**{label}** ({n_dq} DQ and {n_euler} Euler runs, means over runs, DQ first): " + "; ".join(parts) + f". {summary}."
 
 
-def aggregate_markdown(groups: Sequence[Mapping], runs: Sequence[RunMetrics], figures_subdir: str) -> str:
+def videos_markdown(videos: Sequence[str]) -> list[str]:
+    """The section linking the evaluation videos (``python -m dqpipe.video``), paths relative to the report."""
+    if not videos:
+        return []
+    out = ["## Evaluation videos", "",
+           ("Fixed evaluation episodes, rendered by `python -m dqpipe.video`: per agent one row, the front and the "
+            "wrist camera in colour (never seen by the policy), the TCP-to-target error on every frame."), ""]
+    for video in videos:
+        out += [f"- [{video}]({video})", "", f"  ![{video}]({video})", ""]
+    return out
+
+
+def aggregate_markdown(groups: Sequence[Mapping], runs: Sequence[RunMetrics], figures_subdir: str,
+                       videos: Sequence[str] = ()) -> str:
     """``report.md`` of several runs: per configuration, the verdict, Table III and Fig. 4 over seeds, held-out
-    objects apart; then the runs and the code revisions they came from."""
+    objects apart; the evaluation videos; then the runs and the code revisions they came from."""
     out = ["# dqpipe aggregate report: DQ vs Euler over seeds", "",
            ("Each run's mean over its evaluation episodes, then the mean over runs with a 95 % t-interval over runs "
             "(± half-width, n = runs). Runs are averaged only within one configuration (all params but the reward "
@@ -114,6 +128,7 @@ def aggregate_markdown(groups: Sequence[Mapping], runs: Sequence[RunMetrics], fi
         if "training_reward" in g["figures"]:
             out += [f"![Reward during training, {g['label']}]({figures_subdir}/{g['figures']['training_reward']})", ""]
     out += ["Paper errors: Frau-Alfaro et al., Table III (their reward form, Eq. 9). † " + PAPER_GRASP_SOURCE + ".", ""]
+    out += videos_markdown(videos)
     revisions = sorted({r.revision for r in runs if r.revision})
     unknown = sum(1 for r in runs if not r.revision)
     out += ["## Runs", "", _table(["run", "configuration", "reward", "seed", "episodes", "code revision"],
@@ -130,16 +145,22 @@ def aggregate_markdown(groups: Sequence[Mapping], runs: Sequence[RunMetrics], fi
 
 
 def build_aggregate(runs: Sequence[RunMetrics], out_dir: Path, *, smoothing_window: int = 20, band: str = "minmax",
-                    figures_subdir: str = "figures") -> Path:
-    """Write the multi-seed report (``report.md``, ``aggregate.json``, figures) atomically to ``out_dir``: one
-    Table III, Fig. 4 and verdict per configuration (:func:`~dqpipe.report.configurations.group_runs`)."""
+                    figures_subdir: str = "figures", videos_dir: Path | None = None) -> Path:
+    """Write the multi-seed report to ``out_dir``: ``report.md``, ``aggregate.json`` and ``figures/``, each
+    replaced whole (whatever else ``out_dir`` holds, such as the runs or the videos, is left alone): one Table
+    III, Fig. 4 and verdict per configuration (:func:`~dqpipe.report.configurations.group_runs`); the GIFs under
+    ``videos_dir`` are linked from the report."""
     if not runs:
         raise DqpipeError("no evaluated runs to aggregate: pass --runs DIR... or --experiments exp.json with metrics/eval.json")
     out_dir = Path(out_dir)
+    videos = []
+    if videos_dir is not None:
+        if not Path(videos_dir).is_dir():
+            raise DqpipeError(f"videos folder {videos_dir} not found: render them with `python -m dqpipe.video --out {videos_dir}` "
+                              "or leave out --videos")
+        videos = [os.path.relpath(v, out_dir) for v in sorted(Path(videos_dir).rglob("*.gif"))]
     groups = []
-    with atomic_dir(out_dir) as tmp:
-        figures = tmp / figures_subdir
-        figures.mkdir(parents=True)
+    with atomic_dir(out_dir / figures_subdir) as figures:
         for number, group in enumerate(group_runs(runs), start=1):
             # Numbered file names: a label can be long (every param that sets a group apart).
             names = {k: f"{Path(v).stem}_{number}_{group.reward_form}.png" for k, v in FIGURES.items()}
@@ -160,11 +181,12 @@ def build_aggregate(runs: Sequence[RunMetrics], out_dir: Path, *, smoothing_wind
                            "runs": group.runs, "train": table, "held_out": aggregate_table_iii(group.runs, "held_out"),
                            "comparison": compare_rewards(group.runs, "train"),
                            "comparison_held_out": compare_rewards(group.runs, "held_out"), "figures": drawn})
-        write_json_atomic(tmp / "aggregate.json", {
-            "configurations": [{**{k: v for k, v in g.items() if k != "runs"},
-                                "runs": [{"name": r.name, "reward": r.reward, "seed": r.seed, "revision": r.revision}
-                                         for r in g["runs"]]} for g in groups]})
-        (tmp / "report.md").write_text(aggregate_markdown(groups, runs, figures_subdir))
+    write_json_atomic(out_dir / "aggregate.json", {
+        "configurations": [{**{k: v for k, v in g.items() if k != "runs"},
+                            "runs": [{"name": r.name, "reward": r.reward, "seed": r.seed, "revision": r.revision}
+                                     for r in g["runs"]]} for g in groups],
+        "videos": videos})
+    write_text_atomic(out_dir / "report.md", aggregate_markdown(groups, runs, figures_subdir, videos))
     return out_dir / "report.md"
 
 
@@ -232,8 +254,6 @@ def run_table_row(run_dir: Path) -> dict:
 
 def write_run_table(run_dirs: Sequence[Path], out_csv: Path) -> list[dict]:
     """``table.csv``: one row per run folder, in the order given (columns: :data:`RUN_TABLE_COLUMNS`)."""
-    from dqpipe.io import write_text_atomic
-
     rows = [run_table_row(d) for d in run_dirs]
     if not rows:
         raise DqpipeError("no runs: pass --runs DIR... (each with metrics/ and params.yaml)")

@@ -26,6 +26,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     agg.add_argument("--out", type=Path, default=Path("reports/aggregate"))
     agg.add_argument("--window", type=int, default=20, help="episodes in the rolling mean of Fig. 3")
     agg.add_argument("--band", choices=("minmax", "std"), default="minmax", help="band over seeds in Fig. 3")
+    agg.add_argument("--videos", type=Path, help="a folder of evaluation GIFs (python -m dqpipe.video) to link from the report")
     agg.add_argument("--reward-form", help="aggregate only the runs of this reward form (eq9 | progress)")
     tab = sub.add_parser("table", help="one row per run: errors beside blind, shuffled images and validation")
     tab.add_argument("--runs", nargs="+", type=Path, required=True, help="run folders, each holding metrics/ and params.yaml")
@@ -56,7 +57,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             runs += runs_from_exp_show(exp_show)
         if args.reward_form is not None:
             runs = [r for r in runs if r.reward_form == args.reward_form]
-        path = build_aggregate(runs, args.out, smoothing_window=args.window, band=args.band)
+        path = build_aggregate(runs, args.out, smoothing_window=args.window, band=args.band, videos_dir=args.videos)
         print(f"report: {len(runs)} runs -> {path}")
 
     return exit_status(aggregate)
