@@ -110,7 +110,8 @@ stages:
       - evaluate.success_thresholds_m
       - evaluate.success_threshold_rad
     outs:
-      # persist: a killed run resumes from its checkpoint (the run's fingerprint guards against stale ones)
+      # persist: the last finished run stays until the next one replaces it whole; an unfinished run resumes
+      # from its own work folder, models/.pretrain.work/ (src/dqpipe/learn/train.py)
       - models/pretrain:
           persist: true
     metrics:

@@ -3,6 +3,8 @@
 import csv
 import dataclasses
 import json
+import math
+import shutil
 import signal
 import subprocess
 import sys
@@ -12,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from dqpipe.errors import ConfigError
+from dqpipe.errors import ConfigError, DqpipeError, RunStopped
 from dqpipe.learn.agent import ImageSAC
 from dqpipe.learn.train import RunPaths, TrainingRun, pretrained_inputs
 
@@ -79,6 +81,7 @@ def test_overlapped_run_steps_its_env_in_a_subprocess_and_logs_every_episode(tin
     training.prepare()
     assert isinstance(training.env, SubprocVecEnv)
     training.env.close()
+    training.release()
     summary, paths = run(params, "pretrain", tmp_path, scene_assets)
     assert summary["steps"] >= 48
     with (paths.metrics_dir / "episodes.csv").open() as handle:
@@ -108,7 +111,10 @@ TrainingRun(params, "pretrain", RunPaths(Path({str(tmp_path / 'run')!r}), Path({
             scene_dir=Path({str(scene_assets.scene_dir)!r}), objects_manifest=Path({str(scene_assets.objects_manifest)!r}),
             progress_bar=False).run()
 """
-    state = tmp_path / "run" / "checkpoint" / "state.json"
+    work = TrainingRun(params, "pretrain", RunPaths(tmp_path / "run", tmp_path / "metrics"), scene_dir=scene_assets.scene_dir,
+                       objects_manifest=scene_assets.objects_manifest).work_dir
+    assert work == tmp_path / ".run.work" / work.name  # beside the run folder, one per fingerprint
+    state = work / "run" / "checkpoint" / "state.json"
     process = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + 120
     while not state.exists() and process.poll() is None and time.monotonic() < deadline:
@@ -116,6 +122,10 @@ TrainingRun(params, "pretrain", RunPaths(Path({str(tmp_path / 'run')!r}), Path({
     process.kill()
     process.wait()
     assert state.exists(), "no checkpoint was written before the kill"
+    # What DVC's checkout does to unfinished outputs before `dvc exp run` (and a user might do by hand):
+    # the stage's output folders go. The unfinished run lives elsewhere and is not lost.
+    shutil.rmtree(tmp_path / "run", ignore_errors=True)
+    shutil.rmtree(tmp_path / "metrics", ignore_errors=True)
     killed_state = json.loads(state.read_text())
     killed_at = killed_state["steps"]
     assert killed_at < 240 and killed_state["wall_seconds"] > 0
@@ -128,6 +138,7 @@ TrainingRun(params, "pretrain", RunPaths(Path({str(tmp_path / 'run')!r}), Path({
     assert summary["wall_seconds"] == pytest.approx(killed_state["wall_seconds"] + summary["wall_seconds_this_session"], abs=0.2)
     steps = [int(line.split(",")[0]) for line in (tmp_path / "metrics" / "validation.csv").read_text().splitlines()[1:]]
     assert steps == sorted(set(steps)) and steps[-1] >= 240  # no duplicate validations after the resume
+    assert (tmp_path / "run" / "checkpoint" / "state.json").exists() and not (tmp_path / ".run.work").exists()
 
 
 def test_sigterm_stops_a_run_at_an_episode_end_with_a_checkpoint_it_resumes_from(tiny_params, scene_assets, tmp_path):
@@ -147,21 +158,24 @@ sys.exit(exit_status(lambda: TrainingRun(params, "pretrain", RunPaths(Path({str(
             scene_dir=Path({str(scene_assets.scene_dir)!r}), objects_manifest=Path({str(scene_assets.objects_manifest)!r}),
             progress_bar=False).run()))
 """
-    episodes = tmp_path / "run" / "tb"
+    work = TrainingRun(params, "pretrain", RunPaths(tmp_path / "run", tmp_path / "metrics"), scene_dir=scene_assets.scene_dir,
+                       objects_manifest=scene_assets.objects_manifest).work_dir
+    learning = work / "run" / "tb"  # SB3's logger starts with the training loop
     process = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
-    while not episodes.exists() and process.poll() is None and time.monotonic() < deadline:
+    while not learning.exists() and process.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
     time.sleep(2.0)  # some episodes into the run, before its first validation at step 400
     process.send_signal(signal.SIGTERM)
     out, err = process.communicate(timeout=120)
     assert process.returncode == 130, err[-2000:]
-    state = json.loads((tmp_path / "run" / "checkpoint" / "state.json").read_text())
+    assert not (tmp_path / "run").exists()  # an unfinished run is not an output
+    state = json.loads((work / "run" / "checkpoint" / "state.json").read_text())
     stopped_at = state["steps"]
     assert 0 < stopped_at < 400 and stopped_at % params.env.max_steps == 0, stopped_at
     assert err.strip().splitlines()[-1] == (f"stopped: pretrain stopped by SIGTERM at step {stopped_at} of 400, its "
                                             "checkpoint saved: re-run the stage to continue")
-    logged = [int(row["step"]) for row in csv.DictReader((tmp_path / "metrics" / "episodes.csv").open())]
+    logged = [int(row["step"]) for row in csv.DictReader((work / "metrics" / "episodes.csv").open())]
     assert logged and logged[-1] == stopped_at  # the episodes up to the stop are logged, none after it
     finished = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
     assert finished.returncode == 0, finished.stderr[-2000:]
@@ -187,10 +201,12 @@ def test_resumed_run_makes_the_same_next_update_as_the_uninterrupted_one(tiny_pa
     paths = RunPaths(tmp_path / "models" / "pretrain", tmp_path / "metrics" / "pretrain")
     live = TrainingRun(params, "pretrain", paths, scene_dir=scene_assets.scene_dir,
                        objects_manifest=scene_assets.objects_manifest, progress_bar=False)
+    live._publish = lambda: None  # keep its work folder, as a run killed right after its last update would
     live.run()  # ends with the checkpoint at step 24
     resumed = TrainingRun(params, "pretrain", paths, scene_dir=scene_assets.scene_dir,
                           objects_manifest=scene_assets.objects_manifest, progress_bar=False)
     assert resumed.prepare() == 24 and resumed.resumed
+    resumed.release()
     # The live run made one update after its checkpoint (SB3 updates after the rollout the checkpoint
     # was taken in); the resumed run owes it and makes it before collecting anything.
     assert resumed.model.pending_updates == 1
@@ -246,20 +262,37 @@ def test_finetuning_can_warm_up_on_oracle_demonstrations_of_the_new_objects(tiny
     assert far.sum() >= 4 and (cosine[far] > 0.5).mean() >= 0.8
 
 
-def test_a_stale_run_is_moved_aside_not_deleted(tiny_params, scene_assets, tmp_path):
-    params = dataclasses.replace(tiny_params, pretrain=dataclasses.replace(tiny_params.pretrain, steps=24, eval_every=24))
-    _, paths = run(params, "pretrain", tmp_path, scene_assets)
-    old = (paths.checkpoint_dir / "state.json").read_text()
-    # A memory guard failure with other params must leave the old run untouched...
+def test_runs_of_other_params_leave_an_unfinished_run_to_resume(tiny_params, scene_assets, tmp_path, capsys):
+    """One mistyped -S never costs another run's training: an unfinished run keeps its own work folder while
+    runs of other params come and go (a memory-guard failure touches nothing), and resumes after them."""
+    params = dataclasses.replace(tiny_params, pretrain=dataclasses.replace(tiny_params.pretrain, steps=48, eval_every=48))
+    # The first rollout to end with an episode: SB3 collects train_freq steps at a time.
+    stop = math.lcm(params.sac.train_freq, params.env.max_steps)
+    paths = RunPaths(tmp_path / "models" / "pretrain", tmp_path / "metrics" / "pretrain")
+    first = TrainingRun(params, "pretrain", paths, scene_dir=scene_assets.scene_dir,
+                        objects_manifest=scene_assets.objects_manifest, progress_bar=False)
+    first.stop_signal = "SIGTERM"  # as if sent: it stops at its first episode's end, after a checkpoint
+    with pytest.raises(RunStopped, match=f"stopped by SIGTERM at step {stop} of 48"):
+        first.run()
+    state = (first.paths.checkpoint_dir / "state.json").read_text()
     huge = dataclasses.replace(params, seed=params.seed + 1, sac=dataclasses.replace(params.sac, buffer_size=10**9))
     with pytest.raises(ConfigError):
         run(huge, "pretrain", tmp_path, scene_assets)
-    assert (paths.checkpoint_dir / "state.json").read_text() == old
-    # ... and a run with other params starts over, keeping the old one beside it.
-    run(dataclasses.replace(params, seed=params.seed + 1), "pretrain", tmp_path, scene_assets)
-    stale = paths.run_dir.with_name(paths.run_dir.name + ".stale")
-    assert (stale / "checkpoint" / "state.json").read_text() == old
-    assert (paths.checkpoint_dir / "state.json").read_text() != old
+    other = dataclasses.replace(params, seed=params.seed + 1)
+    run(other, "pretrain", tmp_path, scene_assets)
+    assert "1 other unfinished run(s)" in capsys.readouterr().out
+    assert json.loads((paths.metrics_dir / "summary.json").read_text())["resumed_from_step"] == 0
+    assert (first.paths.checkpoint_dir / "state.json").read_text() == state
+    # Another process on the same run is refused while the first holds it.
+    holder = TrainingRun(params, "pretrain", paths, scene_dir=scene_assets.scene_dir,
+                         objects_manifest=scene_assets.objects_manifest, progress_bar=False)
+    holder.prepare()
+    with pytest.raises(DqpipeError, match="another process is running this same pretrain run"):
+        run(params, "pretrain", tmp_path, scene_assets)
+    holder.release()
+    summary, _ = run(params, "pretrain", tmp_path, scene_assets)
+    assert summary["resumed_from_step"] == stop and summary["steps"] >= 48
+    assert not first.work_dir.exists() and not first.work_dir.parent.exists()  # the last unfinished run went
 
 
 @pytest.mark.parametrize("offset_rad", [0.0, 1.2])
@@ -311,6 +344,7 @@ def test_a_run_with_snapshots_trains_its_aux_head_on_the_stage_s_posed_scenes(ti
     again = TrainingRun(params, "pretrain", paths, scene_dir=scene_assets.scene_dir,
                         objects_manifest=scene_assets.objects_manifest, progress_bar=False)
     again.prepare()
+    again.release()
     assert "rendered" in capsys.readouterr().out and again.snapshot_cache.exists()
     assert torch.equal(again.model.aux_snapshots.images, snapshots.images)
     assert torch.equal(again.model.aux_snapshots.target, snapshots.target)
@@ -318,6 +352,7 @@ def test_a_run_with_snapshots_trains_its_aux_head_on_the_stage_s_posed_scenes(ti
     cached = TrainingRun(params, "pretrain", paths, scene_dir=scene_assets.scene_dir,
                          objects_manifest=scene_assets.objects_manifest, progress_bar=False)
     cached.prepare()
+    cached.release()
     assert f"read from {cached.snapshot_cache}" in capsys.readouterr().out
     for field in ("images", "tcp", "target"):
         assert torch.equal(getattr(cached.model.aux_snapshots, field), getattr(snapshots, field)), field

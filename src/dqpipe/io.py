@@ -69,3 +69,21 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
     os.replace(tmp, path)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+def replace_dir(source: str | Path, path: str | Path) -> None:
+    """Move the folder ``source`` to ``path``, replacing ``path`` whole (a copy where they are on different file
+    systems). The old ``path`` survives until the new one is complete, as with :func:`atomic_dir`."""
+    source, path = Path(source), Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    incoming = path.with_name(f".{path.name}.incoming")
+    shutil.rmtree(incoming, ignore_errors=True)
+    shutil.move(str(source), str(incoming))
+    old = None
+    if path.exists():
+        old = path.with_name(f".{path.name}.old")
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(path, old)
+    os.replace(incoming, path)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)

@@ -18,18 +18,25 @@ Best checkpoint criterion: the highest validation ``success_pose`` rate (final e
 < ``evaluate.success_threshold_rad``); ties go to the lower mean final ``linear_error_m``.
 
 Resume: a killed run re-started with the same inputs continues from its last checkpoint, replay
-buffer included, and says so. The checkpoint records a fingerprint of everything that shapes the
-run (params, stage, initial weights); a checkpoint with another fingerprint is discarded and the
-run starts over, so a changed param never continues a stale run.
+buffer included, and says so. An unfinished run lives in a work folder of its own, named by a
+fingerprint of everything that shapes the run (params, code, stage, initial weights): ``.<stage>.work/
+<fingerprint>/`` beside the run folder (``models/.pretrain.work/...``), or under ``$DQPIPE_WORK_DIR``
+(e.g. for ``dvc queue``, whose temporary workspaces are deleted when an experiment fails). Only a finished
+run is moved to the run and metrics folders, each replaced whole. So DVC's checkouts (``dvc exp run``
+checks out ``dvc.lock``'s outputs first, deleting unfinished ones) never touch an unfinished run, a changed
+param never continues a stale one, and a mistyped ``-S`` never deletes hours of another's training.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import functools
 import hashlib
+import fcntl
 import json
+import os
 import shutil
 import signal
 import sys
@@ -45,9 +52,9 @@ from stable_baselines3.common.vec_env import SubprocVecEnv
 
 from dqpipe.config import Params
 from dqpipe.env import ReachEnv
-from dqpipe.errors import RunStopped
+from dqpipe.errors import DqpipeError, RunStopped
 from dqpipe.evaluate import agent_policy, run_episodes, summarize_reach
-from dqpipe.io import write_json_atomic, write_text_atomic
+from dqpipe.io import replace_dir, write_json_atomic, write_text_atomic
 from dqpipe.learn.agent import make_agent
 from dqpipe.learn.snapshots import SnapshotPoses, SnapshotSet, collect_snapshots
 from dqpipe.task import episode_list
@@ -68,6 +75,18 @@ class RunPaths:
     @property
     def checkpoint_dir(self) -> Path:
         return self.run_dir / "checkpoint"
+
+
+WORK_DIR_ENV = "DQPIPE_WORK_DIR"
+
+
+def work_root(run_dir: Path) -> Path:
+    """The folder holding the unfinished runs of the stage whose output is ``run_dir``, one subfolder per
+    fingerprint: ``$DQPIPE_WORK_DIR/<run_dir's name>`` where that is set, else ``.<name>.work/`` beside it."""
+    run_dir = Path(run_dir)
+    if os.environ.get(WORK_DIR_ENV):
+        return Path(os.environ[WORK_DIR_ENV]) / run_dir.name
+    return run_dir.with_name(f".{run_dir.name}.work")
 
 
 def stage_settings(params: Params, stage: str):
@@ -171,12 +190,16 @@ class TrainingRun:
 
     def __init__(self, params: Params, stage: str, paths: RunPaths, *, scene_dir: Path, objects_manifest: Path,
                  init_model: Path | None = None, init_replay_buffer: Path | None = None, progress_bar: bool | None = None):
-        self.params, self.stage, self.paths = params, stage, paths
+        self.params, self.stage, self.outputs = params, stage, paths
         self.object_ids, self.section = stage_settings(params, stage)
         self.scene_dir, self.objects_manifest = Path(scene_dir), Path(objects_manifest)
         self.init_model, self.init_replay_buffer = init_model, init_replay_buffer
         self.progress_bar = sys.stderr.isatty() if progress_bar is None else progress_bar
         self.fingerprint = fingerprint(params, stage, init_model)
+        # Everything is written to the run's work folder; the outputs get it when the run has finished.
+        self.work_dir = work_root(paths.run_dir) / self.fingerprint
+        self.paths = RunPaths(self.work_dir / "run", self.work_dir / "metrics")
+        self._lock_handle = None
         self.episode_count = 0
         self.best: dict | None = None
         self.last_validated: int | None = None
@@ -185,16 +208,37 @@ class TrainingRun:
         self.last_checkpoint: int | None = None
         self.stop_signal: str | None = None  # set by SIGTERM or Ctrl-C: checkpoint and stop at the episode's end
 
-    def _set_aside_stale_run(self) -> None:
-        """Move a previous run's outputs to ``<run_dir>.stale/`` (one generation kept) instead of deleting
-        them: one mistyped ``-S`` must not cost hours of training."""
-        stale = self.paths.run_dir.with_name(self.paths.run_dir.name + ".stale")
-        if self.paths.run_dir.exists() and any(self.paths.run_dir.iterdir()):
-            shutil.rmtree(stale, ignore_errors=True)
-            self.paths.run_dir.rename(stale)
-            print(f"{self.stage}: the previous run in {self.paths.run_dir} was moved to {stale}")
-        shutil.rmtree(self.paths.run_dir, ignore_errors=True)
-        shutil.rmtree(self.paths.metrics_dir, ignore_errors=True)
+    def _claim_work_dir(self, fresh: bool) -> None:
+        """Lock the run's work folder (one process per run); a fresh start clears what a run killed before its
+        first checkpoint left (its posed scenes apart). Names the other unfinished runs of the stage."""
+        self.work_dir.mkdir(parents=True, exist_ok=True)
+        handle = (self.work_dir / ".lock").open("w")
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.close()
+            raise DqpipeError(f"another process is running this same {self.stage} run (its work folder {self.work_dir} is "
+                              "locked): wait for it, or stop it first") from None
+        self._lock_handle = handle
+        if fresh:
+            shutil.rmtree(self.paths.run_dir, ignore_errors=True)
+            shutil.rmtree(self.paths.metrics_dir, ignore_errors=True)
+        others = [d for d in self.work_dir.parent.iterdir() if d.is_dir() and d != self.work_dir]
+        if others:
+            size = sum(f.stat().st_size for d in others for f in d.rglob("*") if f.is_file()) / 2**30
+            print(f"{self.stage}: {len(others)} other unfinished run(s) of other params or code are kept in "
+                  f"{self.work_dir.parent} ({size:.1f} GiB): delete those you will not resume", flush=True)
+
+    def _publish(self) -> None:
+        """The finished run becomes the stage's outputs (the run and metrics folders, each replaced whole); its
+        work folder goes."""
+        self.snapshot_cache.unlink(missing_ok=True)  # a finished stage resumes nothing; DVC need not store 1 GB
+        replace_dir(self.paths.run_dir, self.outputs.run_dir)
+        replace_dir(self.paths.metrics_dir, self.outputs.metrics_dir)
+        self.release()
+        shutil.rmtree(self.work_dir, ignore_errors=True)
+        with contextlib.suppress(OSError):
+            self.work_dir.parent.rmdir()  # the last unfinished run of the stage
 
     def _resumable_state(self) -> dict | None:
         state_path = self.paths.checkpoint_dir / "state.json"
@@ -202,8 +246,7 @@ class TrainingRun:
             return None
         state = json.loads(state_path.read_text())
         if state.get("fingerprint") != self.fingerprint:
-            print(f"{self.stage}: the checkpoint in {self.paths.checkpoint_dir} is from other params or code: starting over "
-                  "(the old run is kept beside it, in .stale)")
+            print(f"{self.stage}: the checkpoint in {self.paths.checkpoint_dir} is from other params or code: starting over")
             return None
         return state
 
@@ -229,11 +272,9 @@ class TrainingRun:
             learning_starts=self.params.finetune.warmup_steps if continuing else None,
             warmup=self.params.finetune.warmup if continuing else None,
         )
-        # Read before a stale run is set aside: posed scenes collected by a session killed before its first
-        # checkpoint are kept too (the key is the run's fingerprint).
+        # Posed scenes collected by a session killed before its first checkpoint are kept too.
         cached_snapshots = SnapshotSet.load(self.snapshot_cache, self.fingerprint) if sac.aux_snapshots else None
-        if state is None:
-            self._set_aside_stale_run()
+        self._claim_work_dir(fresh=state is None)
         self.paths.run_dir.mkdir(parents=True, exist_ok=True)
         done_steps = 0
         if state is not None:
@@ -263,9 +304,9 @@ class TrainingRun:
 
     @property
     def snapshot_cache(self) -> Path:
-        """The stage's posed scenes, kept until the stage finishes: a resume reads them instead of collecting
-        them again (the paper budget's 6 000 scenes take 10-20 min to render)."""
-        return self.paths.run_dir / "snapshots.npz"
+        """The stage's posed scenes, kept in the work folder until the stage finishes: a resume reads them instead
+        of collecting them again (the paper budget's 6 000 scenes take 10-20 min to render)."""
+        return self.work_dir / "snapshots.npz"
 
     def _collect_snapshots(self, cached: SnapshotSet | None) -> SnapshotSet:
         """The stage's posed scenes for the aux head (``sac.aux_snapshots``), drawn from the run's seed and the
@@ -290,8 +331,15 @@ class TrainingRun:
         try:
             return self._run()
         finally:
+            self.release()
             for signum, handler in handlers.items():
                 signal.signal(signum, handler)
+
+    def release(self) -> None:
+        """Unlock the run's work folder (``run`` does; after ``prepare`` alone, call it)."""
+        if self._lock_handle is not None:
+            self._lock_handle.close()
+            self._lock_handle = None
 
     def _stop_on_signals(self) -> dict:
         """SIGTERM or Ctrl-C asks the run to stop at the end of the current episode with a checkpoint (a second
@@ -331,7 +379,6 @@ class TrainingRun:
             self.validate_and_checkpoint(self.model.num_timesteps)
         self._flush_episodes()
         self.model.save(str(self.paths.run_dir / "final_model.zip"))
-        self.snapshot_cache.unlink(missing_ok=True)  # a finished stage resumes nothing; DVC need not store 1 GB
         summary = {
             "stage": self.stage, "steps": int(self.model.num_timesteps), "episodes": self.episode_count,
             "wall_seconds_this_session": round(time.perf_counter() - started, 1),
@@ -342,6 +389,9 @@ class TrainingRun:
         write_json_atomic(self.paths.metrics_dir / "summary.json", summary)
         env.close()
         self.validation_env.close()
+        if getattr(self.model, "_logger", None) is not None:
+            self.model.logger.close()  # TensorBoard's files, before the run folder moves
+        self._publish()
         return summary
 
     def _wall_seconds(self) -> float:
