@@ -61,12 +61,18 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    _swap_into(tmp, path)
+
+
+def _swap_into(new: Path, path: Path) -> None:
+    """Rename the complete folder ``new`` (a sibling of ``path``) to ``path``; the old ``path`` is renamed away
+    first and deleted last."""
     old = None
     if path.exists():
         old = path.with_name(f".{path.name}.old")
         shutil.rmtree(old, ignore_errors=True)
         os.replace(path, old)
-    os.replace(tmp, path)
+    os.replace(new, path)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
 
@@ -79,11 +85,4 @@ def replace_dir(source: str | Path, path: str | Path) -> None:
     incoming = path.with_name(f".{path.name}.incoming")
     shutil.rmtree(incoming, ignore_errors=True)
     shutil.move(str(source), str(incoming))
-    old = None
-    if path.exists():
-        old = path.with_name(f".{path.name}.old")
-        shutil.rmtree(old, ignore_errors=True)
-        os.replace(path, old)
-    os.replace(incoming, path)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+    _swap_into(incoming, path)

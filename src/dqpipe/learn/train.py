@@ -32,9 +32,9 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import fcntl
 import functools
 import hashlib
-import fcntl
 import json
 import os
 import shutil
