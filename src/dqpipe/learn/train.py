@@ -171,16 +171,19 @@ class _TrainingCallback(BaseCallback):
         # At a rollout's end, not at the step itself: SB3 stores a step's transition after the step's
         # callback, and updates after the rollout. A checkpoint here holds every collected transition, and
         # a resume makes the owed update first, so it continues exactly where the run stopped.
-        if getattr(self, "validation_due", False):
-            self.validation_due = False
-            self.model.synchronize()  # overlapped updates finish, their rollout's transitions are stored
-            pending = self.num_timesteps > self.model.learning_starts
-            self.run.validate_and_checkpoint(self.num_timesteps, update_pending=pending)
+        validating = getattr(self, "validation_due", False)
         # A stop waits for an episode's end: a resume starts with a fresh episode, as after any checkpoint.
-        if self.run.stop_signal is not None and getattr(self, "episode_ended", False):
-            self.model.synchronize()
+        stopping = self.run.stop_signal is not None and getattr(self, "episode_ended", False)
+        if not (validating or stopping):
+            return
+        self.validation_due = False
+        self.model.synchronize()  # overlapped updates finish, their rollout's transitions are stored
+        pending = self.num_timesteps > self.model.learning_starts
+        if validating:
+            self.run.validate_and_checkpoint(self.num_timesteps, update_pending=pending)
+        if stopping:
             if self.run.last_checkpoint != self.num_timesteps:
-                self.run.checkpoint(self.num_timesteps, update_pending=self.num_timesteps > self.model.learning_starts)
+                self.run.checkpoint(self.num_timesteps, update_pending=pending)
             raise RunStopped(f"{self.run.stage} stopped by {self.run.stop_signal} at step {self.num_timesteps} of "
                              f"{self.run.section.steps}, its checkpoint saved: re-run the stage to continue")
 
@@ -355,7 +358,7 @@ class TrainingRun:
                   f"(send it again to stop at once)", flush=True)
 
         replaced = {signum: signal.signal(signum, request_stop) or signal.SIG_DFL for signum in (signal.SIGTERM, signal.SIGINT)}
-        return dict(replaced)
+        return replaced
 
     def _run(self) -> dict:
         done_steps = self.prepare()
