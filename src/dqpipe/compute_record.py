@@ -1,0 +1,25 @@
+"""The record of what computed a training run (:mod:`dqpipe.learn.compute` writes one per session into the
+stage's ``summary.json``; the report reads them): plain data, so the report needs neither torch nor the learner.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+
+def merge(records: Sequence[Mapping]) -> dict:
+    """One record for the sessions of a run (a resume may land on another machine): each field's value where
+    the sessions agree, else their distinct values joined by `` | `` (flat, so DVC's metrics show it)."""
+    merged: dict = {}
+    for key in dict.fromkeys(k for r in records for k in r):
+        values = list(dict.fromkeys(str(r[key]) if key in r else "unknown" for r in records))
+        merged[key] = records[0][key] if len(values) == 1 else " | ".join(values)
+    return merged
+
+
+def label(record: Mapping | None) -> str:
+    """A record in a table cell: ``cpu bf16, <processor>, N torch threads`` (``not recorded`` for None)."""
+    if not record:
+        return "not recorded"
+    return (f"{record.get('device', '?')} {record.get('precision', '?')}, {record.get('processor', '?')}, "
+            f"{record.get('torch_threads', '?')} torch threads")
