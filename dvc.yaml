@@ -78,6 +78,7 @@ stages:
       - src/dqpipe/__init__.py
       - src/dqpipe/assets/catalogue.py
       - src/dqpipe/cli.py
+      - src/dqpipe/compute_record.py
       - src/dqpipe/config.py
       - src/dqpipe/dq.py
       - src/dqpipe/env.py
@@ -135,6 +136,7 @@ stages:
       - src/dqpipe/__init__.py
       - src/dqpipe/assets/catalogue.py
       - src/dqpipe/cli.py
+      - src/dqpipe/compute_record.py
       - src/dqpipe/config.py
       - src/dqpipe/dq.py
       - src/dqpipe/env.py
@@ -201,6 +203,7 @@ stages:
       - src/dqpipe/kinematics.py
       - src/dqpipe/learn/agent.py
       - src/dqpipe/learn/buffer.py
+      - src/dqpipe/learn/compute.py
       - src/dqpipe/learn/encoder.py
       - src/dqpipe/learn/policy.py
       - src/dqpipe/learn/snapshots.py
@@ -241,6 +244,7 @@ stages:
       - src/dqpipe/__init__.py
       - src/dqpipe/assets/catalogue.py
       - src/dqpipe/cli.py
+      - src/dqpipe/compute_record.py
       - src/dqpipe/config.py
       - src/dqpipe/errors.py
       - src/dqpipe/io.py

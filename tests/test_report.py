@@ -362,6 +362,40 @@ def test_aggregate_groups_runs_by_configuration_never_averaging_two(tmp_path):
             assert_png(tmp_path / "out" / "figures" / figure)
 
 
+def _set_compute(run_dir, **record):
+    """The compute record the training stages write into their summary.json (dqpipe.learn.compute.describe)."""
+    for stage in ("pretrain", "finetune"):
+        path = run_dir / "metrics" / stage / "summary.json"
+        path.write_text(json.dumps({**json.loads(path.read_text()), "compute": {"device": "cpu", "torch_threads": 1, **record}}))
+
+
+def test_aggregate_never_averages_bf16_and_fp32_runs(tmp_path):
+    """Regression: ``sac.precision: auto`` trains in bf16 or fp32 by machine, and seeds run on two machines were
+    averaged as one configuration (nothing recorded which)."""
+    from dqpipe.report import build_aggregate, group_runs
+    from dqpipe.report.aggregate import run_table_row
+
+    dirs = write_six_runs(tmp_path / "runs")
+    for d in dirs:
+        _set_compute(d, precision="fp32" if d == dirs[2] else "bf16", processor="CPU A")
+    _set_params(dirs[0], sac__precision="bf16")  # asked for bf16 and got it: the same as auto resolved to bf16
+    runs = [load_run(d) for d in dirs]
+    assert runs[2].compute["precision"] == "fp32"
+    groups = group_runs(runs)
+    assert [(g.label, [r.name for r in g.runs]) for g in groups] == [
+        ("eq9 (sac.precision=bf16)", ["dq-1", "dq-2", "euler-1", "euler-2", "euler-3"]), ("eq9 (sac.precision=fp32)", ["dq-3"])]
+    report = build_aggregate(runs, tmp_path / "out").read_text()
+    assert "| dq-3 | eq9 (sac.precision=fp32) | dq | 3 | 4 | unknown | cpu fp32, CPU A, 1 torch threads |" in report
+    assert "not recorded" not in report
+    row = run_table_row(dirs[2])
+    assert (row["precision"], row["processor"]) == ("fp32", "CPU A")
+    # Runs of code that predates the record: said so, in the report and in the table.
+    older = load_run(write_six_runs(tmp_path / "older")[0])
+    assert older.compute is None
+    assert "\"not recorded\"" in build_aggregate([older], tmp_path / "out2").read_text()
+    assert run_table_row(tmp_path / "older" / older.name)["precision"] == ""
+
+
 def test_verdict_is_written_from_the_numbers(tmp_path):
     from dqpipe.report import compare_rewards, verdict_markdown
 

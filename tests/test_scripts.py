@@ -1,6 +1,7 @@
 """The run scripts' list handling (scripts/grid-run), without training: a bad budget fails each run at once."""
 
 import os
+import shutil
 import subprocess
 import uuid
 from pathlib import Path
@@ -23,3 +24,48 @@ def test_grid_run_starts_one_run_per_line_even_with_trailing_blanks():
     finally:
         for name in names:
             (ROOT / "runs" / f"{name}.log").unlink(missing_ok=True)
+
+
+def _git(repo: Path, *args: str) -> str:
+    return subprocess.run(["git", "-C", str(repo), "-c", "user.name=t", "-c", "user.email=t@t", *args], check=True,
+                          capture_output=True, text=True).stdout.strip()
+
+
+def test_clone_run_keeps_a_grid_at_its_pinned_commit(tmp_path):
+    """Regression: the grid's commit lived in runs/paper.rev, which a new machine's checkout does not have, so a
+    grid continued there pinned a new commit; and a finished run of another commit counted as this grid's."""
+    repo = tmp_path / "repo"
+    subprocess.run(["git", "clone", "-q", str(ROOT), str(repo)], check=True)
+    shutil.copytree(ROOT / "scripts", repo / "scripts", dirs_exist_ok=True)  # the scripts under test, as edited
+    _git(repo, "commit", "-q", "--allow-empty", "-m", "old")
+    old = _git(repo, "rev-parse", "HEAD")
+    _git(repo, "commit", "-q", "--allow-empty", "-m", "pinned")
+    pinned = _git(repo, "rev-parse", "HEAD")
+    (repo / "results" / "paper-budget").mkdir(parents=True, exist_ok=True)
+    (repo / "results" / "paper-budget" / "grid-revision").write_text(pinned + "\n")
+    finished = repo / "results" / "paper-budget" / "runs" / "dq-x"
+    (finished / "metrics").mkdir(parents=True)
+    (finished / "metrics" / "eval.json").write_text("{}")
+
+    def clone_run():
+        return subprocess.run([str(repo / "scripts" / "clone-run"), "paper", "dq-x", "seed=1"], capture_output=True,
+                              text=True, timeout=60, env={k: v for k, v in os.environ.items() if k != "CLONE_REV"})
+
+    (finished / "git-revision").write_text(pinned + "\n")
+    result = clone_run()
+    assert result.returncode == 0 and "clone-run dq-x: already finished" in result.stdout, result.stderr
+    # A finished run of another commit is run again at the pinned one (here it stops at the missing scene).
+    (finished / "git-revision").write_text(old + "\n")
+    result = clone_run()
+    assert f"came from commit {old[:10]}, not {pinned[:10]}: running it at {pinned[:10]}" in result.stdout
+    assert result.returncode == 1 and "data/scene/robot.urdf not found" in result.stderr
+    # A clone left at another commit (an earlier grid's unfinished run) is named, never reused nor deleted.
+    for need in ("data/scene/robot.urdf", "data/ycb/objects.json", "dvc.lock"):
+        (repo / need).parent.mkdir(parents=True, exist_ok=True)
+        (repo / need).touch()
+    subprocess.run(["git", "clone", "-q", str(repo), str(repo / "runs" / "dq-x")], check=True)
+    _git(repo / "runs" / "dq-x", "checkout", "-q", "--detach", old)
+    result = clone_run()
+    assert result.returncode == 2 and result.stderr.strip().splitlines() == [
+        f"error: runs/dq-x is a clone of commit {old[:10]}, not {pinned[:10]}: delete it (rm -rf runs/dq-x) to start "
+        f"the run at {pinned[:10]}, or set CLONE_REV={old} to continue it there"]

@@ -16,6 +16,7 @@ import torch
 
 from dqpipe.errors import ConfigError, DqpipeError, RunStopped
 from dqpipe.learn.agent import ImageSAC
+from dqpipe.learn.compute import describe
 from dqpipe.learn.train import RunPaths, TrainingRun, pretrained_inputs
 
 
@@ -129,11 +130,19 @@ TrainingRun(params, "pretrain", RunPaths(Path({str(tmp_path / 'run')!r}), Path({
     killed_state = json.loads(state.read_text())
     killed_at = killed_state["steps"]
     assert killed_at < 240 and killed_state["wall_seconds"] > 0
+    [this_machine] = killed_state["compute"]
+    assert this_machine == describe(params.sac)
+    # The killed session as if it had run on another kind of machine: the resumed run must say so.
+    other = {**this_machine, "precision": "bf16" if this_machine["precision"] == "fp32" else "fp32", "processor": "Other CPU"}
+    state.write_text(json.dumps({**killed_state, "compute": [other]}))
     finished = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
     assert finished.returncode == 0, finished.stderr[-2000:]
     assert f"resuming from the checkpoint at step {killed_at}" in finished.stdout
+    assert "pretrain: warning: resumed on another kind of machine" in finished.stdout
     summary = json.loads((tmp_path / "metrics" / "summary.json").read_text())
     assert summary["steps"] >= 240 and summary["resumed_from_step"] == killed_at
+    assert summary["compute"]["precision"] == f"{other['precision']} | {this_machine['precision']}"
+    assert summary["compute"]["processor"] == f"Other CPU | {this_machine['processor']}"
     # The run's wall time counts the killed session's up to its checkpoint, not only the resumed one's.
     assert summary["wall_seconds"] == pytest.approx(killed_state["wall_seconds"] + summary["wall_seconds_this_session"], abs=0.2)
     steps = [int(line.split(",")[0]) for line in (tmp_path / "metrics" / "validation.csv").read_text().splitlines()[1:]]

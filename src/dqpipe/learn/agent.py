@@ -45,6 +45,7 @@ from torch.nn import functional as F
 from dqpipe.config import SacParams
 from dqpipe.errors import ConfigError
 from dqpipe.learn.buffer import CompactDictReplayBuffer, check_buffer_fits
+from dqpipe.learn.compute import resolve_precision
 from dqpipe.learn.encoder import DEFAULT_KERNEL_SIZES, DEFAULT_STRIDES
 from dqpipe.learn.policy import (
     IMAGES_KEY,
@@ -422,7 +423,7 @@ def make_agent(
             f"sac.encoder_pool=keypoints (each camera has its own filters): use {cameras * round(sac.encoder_channels / cameras)}"
         )
     torch_device = get_device(sac.device)
-    use_bf16 = bf16_supported(torch_device) if sac.precision in ("auto", "bf16") else False
+    use_bf16 = resolve_precision(sac.precision, torch_device) == "bf16"
     bf16_images = bf16_buffer_images(use_bf16, torch_device) if buffer_bf16_images is None else buffer_bf16_images
     check_buffer_fits(env.observation_space, env.action_space, sac.buffer_size, available_bytes=available_bytes,
                       bf16_images=bf16_images)

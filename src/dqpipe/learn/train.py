@@ -50,12 +50,14 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import SubprocVecEnv
 
+from dqpipe.compute_record import label, merge
 from dqpipe.config import Params
 from dqpipe.env import ReachEnv
 from dqpipe.errors import DqpipeError, RunStopped
 from dqpipe.evaluate import agent_policy, run_episodes, summarize_reach
 from dqpipe.io import replace_dir, write_json_atomic, write_text_atomic
 from dqpipe.learn.agent import make_agent
+from dqpipe.learn.compute import describe
 from dqpipe.learn.snapshots import SnapshotPoses, SnapshotSet, collect_snapshots
 from dqpipe.task import episode_list
 
@@ -206,6 +208,7 @@ class TrainingRun:
         self.episode_count = 0
         self.best: dict | None = None
         self.last_validated: int | None = None
+        self.compute: list[dict] = []  # dqpipe.learn.compute.describe of each kind of machine the run ran on
         self.wall_seconds_before = 0.0  # training wall time of earlier sessions, up to the checkpoint resumed
         self.snapshot_seconds = 0.0  # this session's posed-scene collection (sac.aux_snapshots)
         self.last_checkpoint: int | None = None
@@ -258,6 +261,7 @@ class TrainingRun:
         (fine-tuning); return the steps already done. Every check runs before an old output is touched."""
         torch.set_num_threads(self.params.sac.torch_threads)
         sac = self.params.sac
+        this_session = describe(sac)  # raises for a precision this machine lacks, before anything is touched
         state = self._resumable_state()
         self.env = env = training_env(self.params, self.object_ids, self.scene_dir, self.objects_manifest)
         self.validation_env = make_env(self.params, self.object_ids, self.scene_dir, self.objects_manifest)
@@ -295,12 +299,18 @@ class TrainingRun:
             self.model._episode_num = self.episode_count = int(state["episodes"])
             self.best = state.get("best")
             self.wall_seconds_before = float(state.get("wall_seconds", 0.0))
+            self.compute = list(state.get("compute", []))
             print(f"{self.stage}: resuming from the checkpoint at step {done_steps} of {self.section.steps}")
         elif fine_tuning:
             self.model.load_training_state(str(self.init_model))
             if self.init_replay_buffer is not None:
                 self.model.load_replay_buffer(str(self.init_replay_buffer))
         self.resumed = state is not None
+        if this_session not in self.compute:
+            if self.compute:
+                print(f"{self.stage}: warning: resumed on another kind of machine ({label(this_session)}; "
+                      f"the checkpoint's: {', '.join(map(label, self.compute))}) summary.json's compute names both")
+            self.compute.append(this_session)
         if sac.aux_snapshots and self.model.policy.aux_head is not None:
             self.model.aux_snapshots = self._collect_snapshots(cached_snapshots)
         return done_steps
@@ -388,6 +398,7 @@ class TrainingRun:
             # Every session's time up to its last checkpoint (work a kill threw away is not counted).
             "wall_seconds": round(self._wall_seconds(), 1),
             "resumed_from_step": done_steps, "best": self.best, "fingerprint": self.fingerprint,
+            "compute": merge(self.compute),
         }
         write_json_atomic(self.paths.metrics_dir / "summary.json", summary)
         env.close()
@@ -463,7 +474,7 @@ class TrainingRun:
         write_json_atomic(checkpoint / "state.json", {
             "fingerprint": self.fingerprint, "steps": step, "episodes": self.episode_count, "best": self.best,
             "update_pending": update_pending,
-            "wall_seconds": self._wall_seconds(),
+            "wall_seconds": self._wall_seconds(), "compute": self.compute,
         })
 
 

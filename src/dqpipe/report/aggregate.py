@@ -21,6 +21,7 @@ from dqpipe.report.figures import (
     plot_table_iii,
     plot_training_reward,
 )
+from dqpipe import compute_record
 from dqpipe.report.inputs import (
     ERROR_METRICS,
     POLICY_LABELS,
@@ -28,6 +29,7 @@ from dqpipe.report.inputs import (
     read_evaluation,
     read_json,
     read_validation,
+    run_compute,
 )
 from dqpipe.report.markdown import _fmt, _table, fmt_interval
 from dqpipe.report.paper import PAPER_GRASP_SOURCE, PAPER_GRASP_SUCCESS, PAPER_TABLE_III
@@ -131,9 +133,13 @@ def aggregate_markdown(groups: Sequence[Mapping], runs: Sequence[RunMetrics], fi
     out += videos_markdown(videos)
     revisions = sorted({r.revision for r in runs if r.revision})
     unknown = sum(1 for r in runs if not r.revision)
-    out += ["## Runs", "", _table(["run", "configuration", "reward", "seed", "episodes", "code revision"],
+    out += ["## Runs", "", _table(["run", "configuration", "reward", "seed", "episodes", "code revision", "computed on"],
                                   [[r.name, g["label"], r.reward, str(r.seed), str(r.eval.get("episodes")),
-                                    (r.revision or "unknown")[:10]] for g in groups for r in g["runs"]]), ""]
+                                    (r.revision or "unknown")[:10], compute_record.label(r.compute)]
+                                   for g in groups for r in g["runs"]]), ""]
+    if any(r.compute is None for r in runs):
+        out += ["\"not recorded\": the run's code predates the record of its machine and precision "
+                "(`sac.precision: auto` trains in bf16 where the CPU has native bf16, else in fp32).", ""]
     if len(revisions) == 1 and not unknown:
         out += [f"All runs come from commit `{revisions[0]}`.", ""]
     elif not revisions:
@@ -197,7 +203,7 @@ RUN_TABLE_COLUMNS = (
     "linear_error_m", "angle_error_rad", "success_20mm", "grasp_success",
     "blind_linear_error_m", "blind_angle_error_rad", "do_nothing_linear_error_m", "oracle_linear_error_m",
     "shuffled_images_linear_error_m", "shuffled_images_angle_error_rad", "pretrain_best_validation_linear_error_m",
-    "pretrain_final_validation_linear_error_m", "wall_time_s",
+    "pretrain_final_validation_linear_error_m", "wall_time_s", "precision", "processor",
 )
 
 
@@ -247,9 +253,17 @@ def run_table_row(run_dir: Path) -> dict:
         "pretrain_best_validation_linear_error_m": float(np.min(validation["linear_error_m"])),
         "pretrain_final_validation_linear_error_m": float(validation["linear_error_m"][-1]),
         # Training (every session's, where recorded) plus evaluation.
+        # What the wall time was measured on, and what the encoder computed in ("" where not recorded).
+        **_compute_columns(summaries),
         "wall_time_s": round(sum(float(s.get("wall_seconds", s.get("wall_seconds_this_session", 0.0))) for s in summaries)
                              + float(metrics.get("wall_seconds", 0.0)), 1),
     }
+
+
+def _compute_columns(summaries: Sequence[Mapping]) -> dict:
+    compute = run_compute(summaries) or {}
+    # Cells of a comma-separated file: a processor's name could hold a comma.
+    return {"precision": str(compute.get("precision", "")), "processor": str(compute.get("processor", "")).replace(",", " ")}
 
 
 def write_run_table(run_dirs: Sequence[Path], out_csv: Path) -> list[dict]:

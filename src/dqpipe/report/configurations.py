@@ -1,5 +1,6 @@
 """Which runs may be averaged together: runs grouped by their configuration, all params but the reward and
-the seed, and by the code revision they ran where it is known.
+the seed (``sac.precision`` as the run resolved it, where recorded), and by the code revision they ran where it
+is known.
 
 The aggregate report compares the rewards within a configuration, over its seeds. Averaging runs whose other
 params differ (the paper's Eq. 9 and the learning configuration, say, or two learning rates), or whose code
@@ -66,6 +67,9 @@ def group_runs(runs: Sequence[RunMetrics]) -> list[ConfigurationGroup]:
     for run in runs:
         config = configuration(run.params) if run.params else {}
         config["reward_form"] = run.reward_form
+        if run.compute and "precision" in run.compute:
+            # What the encoder computed in (auto resolves per machine), so bf16 and fp32 runs are never averaged.
+            config["sac.precision"] = run.compute["precision"]
         if run.revision:
             config["code revision"] = run.revision[:10]
         key = json.dumps(config, sort_keys=True, default=str)

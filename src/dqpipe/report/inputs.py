@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from dqpipe.compute_record import merge
 from dqpipe.errors import AssetError
 
 TRAINING_STAGES = ("pretrain", "finetune")
@@ -144,6 +145,18 @@ class RunMetrics:
     revision: str | None = None
     """The git commit the run's code came from, where known (``git-revision`` beside ``metrics/``, or an
     experiment's baseline commit)."""
+    compute: Mapping | None = None
+    """What computed the run (:mod:`dqpipe.learn.compute`: device, precision, processor, ...), its training stages'
+    ``summary.json`` records merged; None where the code predates the record."""
+
+
+TRAINING_SUMMARIES = ("metrics/pretrain/summary.json", "metrics/finetune/summary.json")
+
+
+def run_compute(summaries: Sequence[Mapping | None]) -> dict | None:
+    """The ``compute`` records of a run's training summaries merged into one (None where none has one)."""
+    records = [s["compute"] for s in summaries if s and isinstance(s.get("compute"), Mapping)]
+    return merge(records) if records else None
 
 
 def load_run(run_dir: Path) -> RunMetrics:
@@ -158,9 +171,11 @@ def load_run(run_dir: Path) -> RunMetrics:
         raise AssetError(f"{run_dir}: neither metrics/eval.json nor params.yaml names the reward: re-run `dvc repro evaluate`")
     revision_file = run_dir / "git-revision"
     revision = revision_file.read_text().strip() or None if revision_file.exists() else None
+    summaries = [read_json(run_dir / p, p) if (run_dir / p).exists() else None for p in TRAINING_SUMMARIES]
     return RunMetrics(name=run_dir.name, reward=reward, seed=metrics.get("seed", raw.get("seed")), eval=metrics,
                       curve=read_training_curve(run_dir / "metrics"),
-                      reward_form=metrics.get("reward_form", raw.get("reward_form", "eq9")), params=raw, revision=revision)
+                      reward_form=metrics.get("reward_form", raw.get("reward_form", "eq9")), params=raw, revision=revision,
+                      compute=run_compute(summaries))
 
 
 def _file_data(files: Mapping | None, path: str) -> dict | None:
@@ -204,5 +219,6 @@ def runs_from_exp_show(exp_show: Sequence[Mapping], eval_path: str = "metrics/ev
         name = entry.get("name") or (rev[:7] if len(rev) == 40 else rev)
         runs.append(RunMetrics(name=name, reward=reward, seed=metrics.get("seed", params.get("seed")), eval=metrics,
                                reward_form=metrics.get("reward_form", params.get("reward_form", "eq9")), params=params,
-                               revision=entry.get("baseline")))
+                               revision=entry.get("baseline"),
+                               compute=run_compute([_file_data(data.get("metrics"), p) for p in TRAINING_SUMMARIES])))
     return runs
