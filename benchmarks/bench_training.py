@@ -39,6 +39,7 @@ import torch  # noqa: E402
 
 from dqpipe.evaluate import agent_policy, run_episodes  # noqa: E402
 from dqpipe.learn.agent import make_agent  # noqa: E402
+from dqpipe.learn.compute import describe  # noqa: E402
 from dqpipe.learn.train import make_env, training_env  # noqa: E402
 from dqpipe.profile import params_with  # noqa: E402
 from dqpipe.sim.robot import Robot  # noqa: E402
@@ -186,7 +187,7 @@ def main() -> None:
         "timed_steps": {"env": len(env_before) + len(env_after), "minimal_scene": len(minimal_s),
                         "training": args.train_steps, "validation_episodes": len(specs)},
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__,
-                    "load_average_1min": round(os.getloadavg()[0], 2)},
+                    "load_average_1min": round(os.getloadavg()[0], 2), "compute": describe(sac)},
         "note": "mean ms per env step (env: resets included; training: collection, updates and resets); "
                 "projection = warm-up steps at env speed + the rest at training speed + validation rounds",
     }

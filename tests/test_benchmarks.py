@@ -28,3 +28,4 @@ def test_bench_training_runs_on_the_scene_and_prints_its_figures(scene_assets):
     assert report["updates_timed"] > 0
     assert report["params"]["resolution"] == 32
     assert report["projected_full_run_min"]["total"] > 0
+    assert report["machine"]["compute"]["precision"] in ("bf16", "fp32")  # a timing means little without its machine
