@@ -102,6 +102,7 @@ def assert_png(path: Path) -> None:
 
 def test_report_has_valid_figures_and_the_numbers_of_the_files(tmp_path):
     run = write_run(tmp_path / "run")
+    _set_compute(run, precision="bf16", processor="CPU A")
     report = build_report(run / "metrics", tmp_path / "reports", PARAMS, repo_root=tmp_path)
     text = report.read_text()
 
@@ -129,6 +130,7 @@ def test_report_has_valid_figures_and_the_numbers_of_the_files(tmp_path):
     params_block = re.search(r"```yaml\n(.*?)```", text, re.S).group(1)
     assert yaml.safe_load(params_block)["objects"]["held_out"] == list(HELD_OUT)
     assert "not a git checkout" in text and "dvc.lock: no entry" in text
+    assert "- pretrain computed on: cpu bf16, CPU A, 1 torch threads" in text and "- finetune computed on: cpu bf16" in text
 
 
 def test_report_quotes_the_lock_hash_and_whether_eval_json_still_matches_it(tmp_path):

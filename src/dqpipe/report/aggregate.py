@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from dqpipe import compute_record
 from dqpipe.config import REWARD_LABELS
 from dqpipe.errors import AssetError, DqpipeError
 from dqpipe.io import atomic_dir, write_json_atomic, write_text_atomic
@@ -21,7 +22,6 @@ from dqpipe.report.figures import (
     plot_table_iii,
     plot_training_reward,
 )
-from dqpipe import compute_record
 from dqpipe.report.inputs import (
     ERROR_METRICS,
     POLICY_LABELS,

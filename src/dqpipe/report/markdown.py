@@ -8,6 +8,7 @@ from collections.abc import Mapping, Sequence
 
 import yaml
 
+from dqpipe import compute_record
 from dqpipe.config import REWARD_LABELS
 from dqpipe.report.figures import FIGURES
 from dqpipe.report.inputs import ERROR_METRICS, POLICY_LABELS, TRAINING_STAGES, policy_sections
@@ -154,6 +155,8 @@ def render_report_markdown(metrics: Mapping, summaries: Mapping[str, Mapping], p
         out += [f"- git revision: `{commit}`" + state.get(revision.get("dirty"), "")]
     else:
         out += ["- git revision: unknown (not a git checkout)"]
+    for stage, summary in summaries.items():
+        out += [f"- {stage} computed on: {compute_record.label(summary.get('compute'))}"]
     if hashes:
         for h in hashes:
             state = "" if h["matches"] is None else (" (matches the file)" if h["matches"] else " (**differs** from the file: re-run `dvc repro`)")
