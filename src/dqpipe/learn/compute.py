@@ -3,9 +3,9 @@
 A seeded run repeats bit for bit only on the same kind of machine. ``sac.precision: auto`` trains the image
 encoder in bf16 where the hardware computes bf16 natively (oneDNN bf16, e.g. AMX, on a CPU; bf16 CUDA) and in
 fp32 elsewhere; the two differ in every update, and in speed about 2× on this project's CPUs. So a stage
-records what it ran on (``summary.json``'s ``compute``, :mod:`dqpipe.compute_record`), the aggregate report keeps runs of different
-precision apart, and ``sac.precision: bf16`` where there is no native bf16 is refused instead of quietly
-training in fp32.
+records what it ran on (``summary.json``'s ``compute``, :mod:`dqpipe.compute_record`), the aggregate report
+keeps runs of different precision apart, and ``sac.precision: bf16`` where there is no native bf16 is refused
+instead of quietly training in fp32.
 """
 
 from __future__ import annotations

@@ -309,7 +309,7 @@ class TrainingRun:
         if this_session not in self.compute:
             if self.compute:
                 print(f"{self.stage}: warning: resumed on another kind of machine ({label(this_session)}; "
-                      f"the checkpoint's: {', '.join(map(label, self.compute))}) summary.json's compute names both")
+                      f"the checkpoint's: {', '.join(map(label, self.compute))}): summary.json's compute names both")
             self.compute.append(this_session)
         if sac.aux_snapshots and self.model.policy.aux_head is not None:
             self.model.aux_snapshots = self._collect_snapshots(cached_snapshots)

@@ -252,9 +252,9 @@ def run_table_row(run_dir: Path) -> dict:
         "shuffled_images_angle_error_rad": mean(shuffled, "angle_error_rad") if shuffled else "",
         "pretrain_best_validation_linear_error_m": float(np.min(validation["linear_error_m"])),
         "pretrain_final_validation_linear_error_m": float(validation["linear_error_m"][-1]),
-        # Training (every session's, where recorded) plus evaluation.
         # What the wall time was measured on, and what the encoder computed in ("" where not recorded).
         **_compute_columns(summaries),
+        # Training (every session's, where recorded) plus evaluation.
         "wall_time_s": round(sum(float(s.get("wall_seconds", s.get("wall_seconds_this_session", 0.0))) for s in summaries)
                              + float(metrics.get("wall_seconds", 0.0)), 1),
     }
