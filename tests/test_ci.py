@@ -18,7 +18,7 @@ def test_readme_install_and_test_commands_are_in_ci():
     install = readme_block_after("Install")
     tests = readme_block_after("Test")
     assert install == ['python -m pip install -c requirements.lock -e ".[test]"']
-    assert tests == ["python -m pytest -q"]
+    assert tests == ["python -m pytest -q -n auto"]
     for command in install + tests:
         assert command in ci, f"{command!r} is in the README but not in .ci/run"
 
