@@ -5,9 +5,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_bench_training_runs_on_the_scene_and_prints_its_figures(scene_assets):
     """Tiny sizes: the figures mean nothing here, only that (a), (b), (c) and the projection are all measured.
     Regression: it wrapped ``objects.pretrain`` (a tuple of ids) in another tuple and failed on any scene."""

@@ -33,6 +33,7 @@ def tiny_model(small_params, scene_assets, tmp_path_factory):
     return params, root / "run" / "best_model.zip"
 
 
+@pytest.mark.slow
 def test_evaluation_writes_every_documented_key(tiny_model, scene_assets, tmp_path):
     params, model = tiny_model
     # The held-out split uses one of the scene's objects under another role.

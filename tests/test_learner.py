@@ -522,6 +522,7 @@ def test_seeded_cpu_runs_give_identical_weights():
         assert th.equal(first[key], second[key]), key
 
 
+@pytest.mark.slow
 def test_aux_head_learns_to_locate_the_target_and_feeds_the_actor():
     """The images of PointReachEnv encode the target's x: the aux loss reaches the encoder, and trained with
     it the estimate of the target-minus-TCP error is far better than without it (weight 0). The head estimates

@@ -71,6 +71,7 @@ def test_seeded_runs_are_repeatable(tiny_params, scene_assets, tmp_path):
     assert episodes(tmp_path / "a") == episodes(tmp_path / "b")
 
 
+@pytest.mark.slow
 def test_overlapped_run_steps_its_env_in_a_subprocess_and_logs_every_episode(tiny_params, scene_assets, tmp_path):
     from stable_baselines3.common.vec_env import SubprocVecEnv
 
@@ -97,6 +98,7 @@ def test_oversized_buffer_is_refused_before_any_step(tiny_params, scene_assets, 
     assert not (tmp_path / "metrics" / "pretrain" / "episodes.csv").exists()
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_from_its_checkpoint(tiny_params, scene_assets, tmp_path):
     """A real kill (SIGKILL after the first checkpoint), then a re-run continues from it."""
     params = dataclasses.replace(tiny_params, pretrain=dataclasses.replace(tiny_params.pretrain, steps=240, eval_every=24))
@@ -150,6 +152,7 @@ TrainingRun(params, "pretrain", RunPaths(Path({str(tmp_path / 'run')!r}), Path({
     assert (tmp_path / "run" / "checkpoint" / "state.json").exists() and not (tmp_path / ".run.work").exists()
 
 
+@pytest.mark.slow
 def test_sigterm_stops_a_run_at_an_episode_end_with_a_checkpoint_it_resumes_from(tiny_params, scene_assets, tmp_path):
     """A real SIGTERM between validations: the stage saves a checkpoint at the episode's end and exits 130 with
     one line; the re-run continues from that step, not from the last validation."""

@@ -11,7 +11,7 @@ Two entry points:
 
 - :func:`build_report` (the DVC ``report`` stage): one run, ``report.md`` and ``figures/*.png``;
 - ``python -m dqpipe.report aggregate --runs DIR... [--experiments exp.json] --out reports/aggregate``:
-  several runs grouped by configuration (``configurations``: all params but the reward and the seed), per
+  several runs grouped by configuration (``configurations``: all params but the reward and the seed, one code revision and precision), per
   group a DQ-vs-Euler verdict, Table III and Fig. 4 with t-intervals over seeds and Fig. 3 with a band;
 - ``python -m dqpipe.report table --runs DIR... --out table.csv``: one row per run.
 - ``python -m dqpipe.report per-object --runs DIR... [--metric M] [--split S]``: runs side by side per object.
