@@ -150,7 +150,7 @@ class RunMetrics:
     ``summary.json`` records merged; None where the code predates the record."""
 
 
-TRAINING_SUMMARIES = ("metrics/pretrain/summary.json", "metrics/finetune/summary.json")
+TRAINING_SUMMARIES = tuple(f"metrics/{stage}/summary.json" for stage in TRAINING_STAGES)
 
 
 def run_compute(summaries: Sequence[Mapping | None]) -> dict | None:
