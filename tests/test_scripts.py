@@ -6,6 +6,8 @@ import subprocess
 import uuid
 from pathlib import Path
 
+from dqpipe.learn.policy import bf16_supported
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -79,4 +81,10 @@ def test_paper_grid_refuses_a_bad_form_or_precision_before_it_pins_or_starts_any
         result = subprocess.run([str(ROOT / "scripts" / "paper-grid")], capture_output=True, text=True, timeout=60,
                                 env={**os.environ, **env})
         assert result.returncode == 2 and result.stderr.strip() == message and not result.stdout
+    # The grid is fp32; PRECISION=bf16 (a grid of its own) is refused where the machine has no native bf16.
+    if not bf16_supported("cpu"):
+        result = subprocess.run([str(ROOT / "scripts" / "paper-grid")], capture_output=True, text=True, timeout=60,
+                                env={**os.environ, "PRECISION": "bf16"})
+        assert result.returncode == 2 and not result.stdout
+        assert result.stderr.strip().endswith("for scripts/paper-grid: leave PRECISION unset (the grid's fp32)")
     assert (pin.read_text() if pin.exists() else None) == pinned_before
