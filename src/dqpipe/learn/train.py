@@ -146,6 +146,18 @@ class _CsvLog:
         write_text_atomic(self.path, text)
 
 
+def progress_text(step: int, total_steps: int, interval_steps: int, interval_seconds: float, learning_starts: int) -> str:
+    """The pace of the last ``interval_steps`` env steps (ending at ``step``, taking ``interval_seconds`` of wall
+    time) and the ETA of the remaining steps at that pace, in minutes. The warm-up's steps
+    (before ``learning_starts``) make no updates and run several times faster than the rest, so an interval
+    that began in it gives no ETA."""
+    rate = interval_steps / max(interval_seconds, 1e-9)
+    if step - interval_steps < learning_starts:
+        return f"{rate:.1f} steps/s in the warm-up, without updates: ETA after the next validation"
+    eta_min = (total_steps - step) / rate / 60 if rate > 0 else float("nan")
+    return f"{rate:.1f} steps/s since the last validation, ETA {eta_min:.0f} min"
+
+
 class _TrainingCallback(BaseCallback):
     """Logs episodes; every ``eval_every`` steps validates, checkpoints and keeps the best model."""
 
@@ -381,6 +393,7 @@ class TrainingRun:
             self.validation_log.truncate_after(done_steps)
         started = time.perf_counter()
         self._clock = (started, done_steps)
+        self._interval = self._clock  # the steps since the last validation line, for its pace and ETA
         remaining = self.section.steps - done_steps
         if remaining > 0:
             self.model.learn(
@@ -451,10 +464,11 @@ class TrainingRun:
             self.model.save(str(self.paths.run_dir / "best_model.zip"))
             write_json_atomic(self.paths.run_dir / "best.json", result)
         self.checkpoint(step, update_pending)
-        started, first_step = getattr(self, "_clock", (time.perf_counter(), step))
-        rate = (step - first_step) / max(time.perf_counter() - started, 1e-9)
-        eta = (self.section.steps - step) / rate if rate > 0 else float("nan")
-        print(f"{self.stage}: step {step}/{self.section.steps} ({rate:.1f} steps/s, ETA {eta / 60:.0f} min): "
+        since, since_step = getattr(self, "_interval", (time.perf_counter(), step))
+        now = time.perf_counter()
+        pace = progress_text(step, self.section.steps, step - since_step, now - since, self.model.learning_starts)
+        self._interval = (now, step)  # the next interval includes this validation and checkpoint
+        print(f"{self.stage}: step {step}/{self.section.steps} ({pace}): "
               f"validation success_pose {result['success_pose']:.2f}, "
               f"final error {result['linear_error_m'] * 1000:.1f} mm / {result['angle_error_rad']:.3f} rad", flush=True)
 
