@@ -478,3 +478,16 @@ def test_per_object_puts_runs_side_by_side_beside_the_first_runs_baselines(tmp_p
     assert main(["per-object", "--runs", str(tmp_path / "missing")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 2 and "pick --split train" in err and "dvc repro evaluate" in err
+
+
+def test_run_table_row_names_a_missing_file_of_the_run_in_one_line(tmp_path):
+    from dqpipe.errors import AssetError
+    from dqpipe.report.aggregate import run_table_row
+
+    run_dir = write_six_runs(tmp_path / "runs")[0]
+    (run_dir / "metrics" / "finetune" / "summary.json").unlink()
+    with pytest.raises(AssetError, match=r"metrics/finetune/summary.json not found: run `dvc repro finetune` first"):
+        run_table_row(run_dir)
+    (run_dir / "params.yaml").unlink()
+    with pytest.raises(AssetError, match=r"params.yaml not found: copy the run's params.yaml beside its metrics/"):
+        run_table_row(run_dir)

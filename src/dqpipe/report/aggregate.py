@@ -9,7 +9,6 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from dqpipe import compute_record
 from dqpipe.config import REWARD_LABELS
@@ -25,9 +24,11 @@ from dqpipe.report.figures import (
 from dqpipe.report.inputs import (
     ERROR_METRICS,
     POLICY_LABELS,
+    TRAINING_STAGES,
+    TRAINING_SUMMARIES,
     RunMetrics,
-    read_evaluation,
-    read_json,
+    missing_file,
+    read_run_files,
     read_validation,
     run_compute,
 )
@@ -219,12 +220,15 @@ def _pretrain_objects(objects: Mapping) -> str:
 def run_table_row(run_dir: Path) -> dict:
     """One row of a results table from a run folder (``metrics/`` and ``params.yaml`` of a real run)."""
     run_dir = Path(run_dir)
-    metrics = read_evaluation(run_dir / "metrics")
-    raw = yaml.safe_load((run_dir / "params.yaml").read_text()) if (run_dir / "params.yaml").exists() else {}
+    files = read_run_files(run_dir)
+    metrics, raw = files.eval, files.params
     if not raw:
         raise AssetError(f"{run_dir}/params.yaml not found: copy the run's params.yaml beside its metrics/")
+    for stage, path, summary in zip(TRAINING_STAGES, TRAINING_SUMMARIES, files.summaries):
+        if summary is None:
+            raise missing_file(run_dir / path, stage)
+    summaries = files.summaries
     mean = lambda section, key: section["reach"][key]["mean"]
-    summaries = [read_json(run_dir / "metrics" / stage / "summary.json", stage) for stage in ("pretrain", "finetune")]
     validation = read_validation(run_dir / "metrics", "pretrain")
     baselines, ablation = metrics.get("baselines", {}), metrics.get("ablation", {})
     shuffled = ablation.get("shuffled_images")

@@ -38,7 +38,7 @@ ERROR_METRICS = (("linear_error_m", "linear error (m)"), ("angle_error_rad", "an
 # ---------------------------------------------------------------------------------------------------------------
 # Reading metrics files. A missing file is an AssetError that names the stage which writes it.
 
-def _missing(path: Path, stage: str) -> AssetError:
+def missing_file(path: Path, stage: str) -> AssetError:
     return AssetError(f"{path} not found: run `dvc repro {stage}` first (the report reads metrics files only)")
 
 
@@ -67,7 +67,7 @@ def read_json(path: Path, stage: str) -> dict:
     try:
         return json.loads(path.read_text())
     except FileNotFoundError:
-        raise _missing(path, stage) from None
+        raise missing_file(path, stage) from None
     except json.JSONDecodeError:
         raise AssetError(f"{path} is not valid JSON: re-run `dvc repro {stage}`") from None
 
@@ -81,7 +81,7 @@ def read_csv_columns(path: Path, stage: str, numeric: Sequence[str]) -> dict[str
             rows = list(reader)
             header = reader.fieldnames or []
     except FileNotFoundError:
-        raise _missing(path, stage) from None
+        raise missing_file(path, stage) from None
     absent = [c for c in numeric if c not in header]
     if absent:
         raise AssetError(f"{path} has no column {absent[0]!r}: re-run `dvc repro {stage}`")
@@ -159,23 +159,39 @@ def run_compute(summaries: Sequence[Mapping | None]) -> dict | None:
     return merge(records) if records else None
 
 
-def load_run(run_dir: Path) -> RunMetrics:
-    """A run folder holding ``metrics/`` (and ``params.yaml``), e.g. from ``dvc exp apply`` + copy."""
+@dataclasses.dataclass(frozen=True)
+class RunFiles:
+    """What a run folder holds, read once: ``metrics/eval.json``, ``params.yaml`` ({} where absent) and the
+    training stages' ``summary.json`` (None where absent), in :data:`TRAINING_STAGES` order."""
+
+    eval: dict
+    params: dict
+    summaries: tuple[dict | None, ...]
+
+
+def read_run_files(run_dir: Path) -> RunFiles:
     run_dir = Path(run_dir)
-    metrics = read_evaluation(run_dir / "metrics")
     raw = {}
     if (run_dir / "params.yaml").exists():
         raw = yaml.safe_load((run_dir / "params.yaml").read_text()) or {}
+    summaries = tuple(read_json(run_dir / p, p) if (run_dir / p).exists() else None for p in TRAINING_SUMMARIES)
+    return RunFiles(eval=read_evaluation(run_dir / "metrics"), params=raw, summaries=summaries)
+
+
+def load_run(run_dir: Path) -> RunMetrics:
+    """A run folder holding ``metrics/`` (and ``params.yaml``), e.g. from ``dvc exp apply`` + copy."""
+    run_dir = Path(run_dir)
+    files = read_run_files(run_dir)
+    metrics, raw = files.eval, files.params
     reward = metrics.get("reward", raw.get("reward"))
     if reward is None:
         raise AssetError(f"{run_dir}: neither metrics/eval.json nor params.yaml names the reward: re-run `dvc repro evaluate`")
     revision_file = run_dir / "git-revision"
     revision = revision_file.read_text().strip() or None if revision_file.exists() else None
-    summaries = [read_json(run_dir / p, p) if (run_dir / p).exists() else None for p in TRAINING_SUMMARIES]
     return RunMetrics(name=run_dir.name, reward=reward, seed=metrics.get("seed", raw.get("seed")), eval=metrics,
                       curve=read_training_curve(run_dir / "metrics"),
                       reward_form=metrics.get("reward_form", raw.get("reward_form", "eq9")), params=raw, revision=revision,
-                      compute=run_compute(summaries))
+                      compute=run_compute(files.summaries))
 
 
 def _file_data(files: Mapping | None, path: str) -> dict | None:
