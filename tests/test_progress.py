@@ -1,0 +1,67 @@
+"""python -m dqpipe.progress: a grid's runs read from their clones' files (TensorBoard logs, checkpoints)."""
+
+import json
+import shutil
+from pathlib import Path
+
+from torch.utils.tensorboard import SummaryWriter
+
+from dqpipe.progress import main, pace, run_progress
+
+ROOT = Path(__file__).resolve().parents[1]
+COMMIT = "376c14727c08c12d494691f7597b5f9cba1acba6"
+
+
+def make_clone(runs: Path, name: str, events: list[tuple[float, int]], checkpoint_step: int | None) -> Path:
+    """A run clone as scripts/clone-run leaves it mid-pretraining: detached HEAD, params.yaml, the stage's work
+    folder with SB3's TensorBoard log (scalars at (wall time, step)) and the last checkpoint's state.json."""
+    clone = runs / name
+    (clone / ".git").mkdir(parents=True)
+    (clone / ".git" / "HEAD").write_text(COMMIT + "\n")
+    shutil.copy(ROOT / "params.yaml", clone / "params.yaml")
+    run = clone / "models" / ".pretrain.work" / "0123abcd" / "run"
+    writer = SummaryWriter(str(run / "tb" / "pretrain_1"))
+    for wall_time, step in events:
+        writer.add_scalar("rollout/ep_rew_mean", -1.0, step, walltime=wall_time)
+    writer.close()
+    if checkpoint_step is not None:
+        (run / "checkpoint").mkdir()
+        (run / "checkpoint" / "state.json").write_text(json.dumps({"steps": checkpoint_step}))
+    return clone
+
+
+def test_pace_is_over_the_last_window_of_the_log():
+    events = [(0.0, 0), (100.0, 2800), (200.0, 5000), (800.0, 6800), (1400.0, 8600)]
+    assert pace(events, window_s=600) == (3.0, 6800)  # the warm-up's fast steps are outside the window
+    assert pace(events, window_s=10) == (3.0, 6800)  # a window shorter than the log's spacing: the last two events
+    assert pace(events[:1], window_s=600) is None
+
+
+def test_progress_reports_step_checkpoint_pace_and_eta_of_each_run(tmp_path, capsys):
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    trained = make_clone(runs, "dq-eq9-s1", [(0.0, 0), (200.0, 5000), (800.0, 6800), (1400.0, 8600)], 5000)
+    warm = make_clone(runs, "euler-eq9-s1", [(0.0, 0), (100.0, 2000), (200.0, 4000)], None)
+    running = {trained.resolve(), warm.resolve()}
+    # 43 500 - 8 600 steps left at 3 steps/s: 194 min.
+    assert run_progress(trained, results, 600, running).line() == (
+        "dq-eq9-s1: running, pretrain step 8600/43500, checkpoint at 5000, 3.00 steps/s, ETA 194 min")
+    assert run_progress(warm, results, 600, running).line() == (
+        "euler-eq9-s1: running, pretrain step 4000/43500, checkpoint at none yet, 20.00 steps/s, in the warm-up: no ETA yet")
+    assert run_progress(trained, results, 600, set()).line() == (
+        "dq-eq9-s1: stopped, pretrain step 8600/43500, checkpoint at 5000")
+    # Finished: its results folder holds the clone's commit; a finished run of another commit is not this one.
+    (results / "dq-eq9-s1" / "metrics").mkdir(parents=True)
+    (results / "dq-eq9-s1" / "metrics" / "eval.json").write_text("{}")
+    (results / "dq-eq9-s1" / "git-revision").write_text("d6dd101583" + "0" * 30 + "\n")
+    assert run_progress(trained, results, 600, set()).state == "stopped"
+    (results / "dq-eq9-s1" / "git-revision").write_text(COMMIT + "\n")
+    assert run_progress(trained, results, 600, set()).line() == "dq-eq9-s1: finished"
+    assert main(["--runs-dir", str(runs), "--results-dir", str(results)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out == ["dq-eq9-s1: finished", "euler-eq9-s1: stopped, pretrain step 4000/43500, checkpoint at none yet"]
+
+
+def test_progress_without_runs_says_how_to_start_them(tmp_path, capsys):
+    assert main(["--runs-dir", str(tmp_path / "runs")]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"error: no run clones in {tmp_path / 'runs'}/: start a grid (scripts/paper-grid) or pass --runs-dir")
