@@ -76,7 +76,7 @@ def test_clone_run_keeps_a_grid_at_its_pinned_commit(tmp_path):
 def test_paper_grid_refuses_a_bad_form_or_precision_before_it_pins_or_starts_anything():
     pin = ROOT / "results" / "paper-budget" / "grid-revision"
     pinned_before = pin.read_text() if pin.exists() else None
-    for env, message in (({"FORMS": "eq9 lern"}, "error: FORMS holds 'lern': use learn, eq9 or both ('learn eq9')"),
+    for env, message in (({"FORMS": "eq9 lern"}, "error: FORMS holds 'lern': use eq9, learn or both ('eq9 learn')"),
                          ({"PRECISION": "auto"}, "error: PRECISION='auto': use bf16 or fp32")):
         result = subprocess.run([str(ROOT / "scripts" / "paper-grid")], capture_output=True, text=True, timeout=60,
                                 env={**os.environ, **env})
