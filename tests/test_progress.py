@@ -61,6 +61,22 @@ def test_progress_reports_step_checkpoint_pace_and_eta_of_each_run(tmp_path, cap
     assert out == ["dq-eq9-s1: finished", "euler-eq9-s1: stopped, pretrain step 4000/43500, checkpoint at none yet"]
 
 
+def test_progress_between_and_after_the_training_stages_names_the_last_finished_stage(tmp_path):
+    # Once a training stage is done, DVC has moved its work folder away: the run was reported "not started"
+    # while it evaluated, and between pre-training and fine-tuning.
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    clone = make_clone(runs, "dq-eq9-s1", [(0.0, 0), (200.0, 5000)], 5000)
+    shutil.rmtree(clone / "models" / ".pretrain.work")
+    (clone / "metrics" / "pretrain").mkdir(parents=True)
+    (clone / "metrics" / "pretrain" / "summary.json").write_text("{}")
+    assert run_progress(clone, results, 600, set()).line() == "dq-eq9-s1: stopped, pretrain done"
+    assert run_progress(clone, results, 600, {clone.resolve()}).line() == "dq-eq9-s1: running, pretrain done"
+    (clone / "metrics" / "finetune").mkdir()
+    (clone / "metrics" / "finetune" / "summary.json").write_text("{}")
+    assert run_progress(clone, results, 600, {clone.resolve()}).line() == (
+        "dq-eq9-s1: running, finetune done, evaluating")
+
+
 def test_progress_without_runs_says_how_to_start_them(tmp_path, capsys):
     assert main(["--runs-dir", str(tmp_path / "runs")]) == 2
     assert capsys.readouterr().err.strip() == (

@@ -1,7 +1,8 @@
 """How far the runs of a grid are, read from their clones (``runs/NAME/``, made by ``scripts/clone-run``).
 
-Per run: its state (running: a stage process works in the clone; finished: its results folder holds the clone's
-commit's ``eval.json``; stopped: neither), the stage it is in, the env step it reached (its TensorBoard log, which
+Per run: its state (running: ``dvc repro`` or a stage process works in the clone; finished: its results folder holds
+the clone's commit's ``eval.json``; stopped: neither), the stage it is in (after the training stages, the last one
+that finished: its ``metrics/<stage>/summary.json``), the env step it reached (its TensorBoard log, which
 SB3 writes every few episodes), the step of its last checkpoint (what a resume continues from), its pace over the
 last ``window_s`` seconds of that log, and the ETA of the stage at that pace. A pace measured (partly) in the
 warm-up, whose steps make no updates and run several times faster, gives no ETA.
@@ -36,10 +37,14 @@ class RunProgress:
     checkpoint_step: int | None = None  # env steps of its last checkpoint (a resume starts there)
     steps_per_s: float | None = None  # over the last window of the log
     eta_min: float | None = None  # the stage's remaining steps at that pace, minutes
+    finished_stage: str | None = None  # with no training stage in progress: the last one that finished
 
     def line(self) -> str:
         if self.stage is None:
-            return f"{self.name}: {self.state}"
+            if self.finished_stage is None:
+                return f"{self.name}: {self.state}"
+            after = ", evaluating" if self.state == "running" and self.finished_stage == STAGES[-1] else ""
+            return f"{self.name}: {self.state}, {self.finished_stage} done{after}"
         parts = [f"{self.name}: {self.state}, {self.stage} step {self.step}/{self.total_steps}",
                  f"checkpoint at {self.checkpoint_step if self.checkpoint_step is not None else 'none yet'}"]
         if self.steps_per_s is not None:
@@ -71,12 +76,13 @@ def pace(events: list[tuple[float, int]], window_s: float) -> tuple[float, int] 
 
 
 def _stage_process_cwds() -> set[Path]:
-    """The working folders of the training/evaluation stage processes running on this machine."""
+    """The working folders of the ``dvc repro`` and stage processes running on this machine (``dvc repro`` too: it
+    runs between one stage's process and the next)."""
     cwds = set()
     for pid in filter(str.isdigit, os.listdir("/proc")):
         try:
             cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            if "stages/" in cmdline and "python" in cmdline:
+            if "python" in cmdline and ("stages/" in cmdline or "dvc repro" in cmdline):
                 cwds.add(Path(os.readlink(f"/proc/{pid}/cwd")).resolve())
         except OSError:
             continue  # gone, or not ours to read
@@ -115,6 +121,9 @@ def run_progress(clone: Path, results_dir: Path, window_s: float = 600.0,
         steps_per_s, window_start = rate
         eta = (total - step) / steps_per_s / 60 if window_start >= learning_starts[stage] and steps_per_s > 0 else None
         return RunProgress(clone.name, state, stage, step, total, checkpoint, steps_per_s, eta)
+    finished_stages = [stage for stage in STAGES if (clone / "metrics" / stage / "summary.json").exists()]
+    if finished_stages:
+        return RunProgress(clone.name, state, finished_stage=finished_stages[-1])
     return RunProgress(clone.name, state if state == "running" else "not started")
 
 
