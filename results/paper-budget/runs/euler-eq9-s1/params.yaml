@@ -93,7 +93,7 @@ sac:
   encoder_channels: 32               # conv filters, all cameras together (keypoints: a multiple of 3)
   encoder_pool: flatten              # flatten (all positions into a linear layer) | keypoints (per-camera soft keypoints + covariance)
   augment: true                      # DrQ random shifts of the images
-  precision: auto                    # auto (bf16 where the hardware has it) | bf16 | fp32
+  precision: fp32                    # auto (bf16 where the hardware has it) | bf16 | fp32
   asymmetric: true                   # the critics also see the true target pose (simulation only)
   torch_threads: 1
   encoder: critic                    # critic (encoder trained by the critic loss) | aux (+ target-pose head) | aux_only (by that head alone) | state (actor sees the target)
