@@ -49,6 +49,11 @@ def test_progress_reports_step_checkpoint_pace_and_eta_of_each_run(tmp_path, cap
         "euler-eq9-s1: running, pretrain step 4000/43500, checkpoint at none yet, 20.00 steps/s, in the warm-up: no ETA yet")
     assert run_progress(trained, results, 600, set()).line() == (
         "dq-eq9-s1: stopped, pretrain step 8600/43500, checkpoint at 5000")
+    # A stage setting up (no TensorBoard log, no checkpoint yet) was "step None/43500".
+    starting = make_clone(runs, "dq-learn-s1", [], None)
+    assert run_progress(starting, results, 600, {starting.resolve()}).line() == (
+        "dq-learn-s1: running, pretrain starting: no step logged yet")
+    shutil.rmtree(starting)
     # Finished: its results folder holds the clone's commit; a finished run of another commit is not this one.
     (results / "dq-eq9-s1" / "metrics").mkdir(parents=True)
     (results / "dq-eq9-s1" / "metrics" / "eval.json").write_text("{}")

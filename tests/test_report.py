@@ -130,7 +130,7 @@ def test_report_has_valid_figures_and_the_numbers_of_the_files(tmp_path):
     params_block = re.search(r"```yaml\n(.*?)```", text, re.S).group(1)
     assert yaml.safe_load(params_block)["objects"]["held_out"] == list(HELD_OUT)
     assert "not a git checkout" in text and "dvc.lock: no entry" in text
-    assert "- pretrain computed on: cpu bf16, CPU A, 1 torch threads" in text and "- finetune computed on: cpu bf16" in text
+    assert "- pretrain computed on: cpu bf16, CPU A, 1 torch thread" in text and "- finetune computed on: cpu bf16" in text
 
 
 def test_report_quotes_the_lock_hash_and_whether_eval_json_still_matches_it(tmp_path):
@@ -387,7 +387,7 @@ def test_aggregate_never_averages_bf16_and_fp32_runs(tmp_path):
     assert [(g.label, [r.name for r in g.runs]) for g in groups] == [
         ("eq9 (sac.precision=bf16)", ["dq-1", "dq-2", "euler-1", "euler-2", "euler-3"]), ("eq9 (sac.precision=fp32)", ["dq-3"])]
     report = build_aggregate(runs, tmp_path / "out").read_text()
-    assert "| dq-3 | eq9 (sac.precision=fp32) | dq | 3 | 4 | unknown | cpu fp32, CPU A, 1 torch threads |" in report
+    assert "| dq-3 | eq9 (sac.precision=fp32) | dq | 3 | 4 | unknown | cpu fp32, CPU A, 1 torch thread |" in report
     assert "not recorded" not in report
     row = run_table_row(dirs[2])
     assert (row["precision"], row["processor"]) == ("fp32", "CPU A")

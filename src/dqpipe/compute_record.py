@@ -21,5 +21,6 @@ def label(record: Mapping | None) -> str:
     """A record in a table cell: ``cpu bf16, <processor>, N torch threads`` (``not recorded`` for None)."""
     if not record:
         return "not recorded"
+    threads = record.get("torch_threads", "?")
     return (f"{record.get('device', '?')} {record.get('precision', '?')}, {record.get('processor', '?')}, "
-            f"{record.get('torch_threads', '?')} torch threads")
+            f"{threads} torch thread{'' if threads == 1 else 's'}")

@@ -45,6 +45,8 @@ class RunProgress:
                 return f"{self.name}: {self.state}"
             after = ", evaluating" if self.state == "running" and self.finished_stage == STAGES[-1] else ""
             return f"{self.name}: {self.state}, {self.finished_stage} done{after}"
+        if self.step is None:  # the stage's set-up (e.g. rendering its posed scenes) comes before its first log
+            return f"{self.name}: {self.state}, {self.stage} starting: no step logged yet"
         parts = [f"{self.name}: {self.state}, {self.stage} step {self.step}/{self.total_steps}",
                  f"checkpoint at {self.checkpoint_step if self.checkpoint_step is not None else 'none yet'}"]
         if self.steps_per_s is not None:
