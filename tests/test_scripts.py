@@ -3,8 +3,11 @@
 import os
 import shutil
 import subprocess
+import sys
 import uuid
 from pathlib import Path
+
+import pytest
 
 from dqpipe.learn.policy import bf16_supported
 
@@ -88,3 +91,20 @@ def test_paper_grid_refuses_a_bad_form_or_precision_before_it_pins_or_starts_any
         assert result.returncode == 2 and not result.stdout
         assert result.stderr.strip().endswith("for scripts/paper-grid: leave PRECISION unset (the grid's fp32)")
     assert (pin.read_text() if pin.exists() else None) == pinned_before
+
+
+def test_scripts_name_the_fix_where_python_cannot_import_dqpipe(tmp_path):
+    """Regression: scripts/grid-status run outside the project's environment printed Python's ModuleNotFoundError
+    (`Error while finding module specification for 'dqpipe.progress'`), which does not say what to do."""
+    python = tmp_path / "python"   # the base interpreter, without this environment's packages
+    python.symlink_to(sys._base_executable)
+    if subprocess.run([str(python), "-c", "import dqpipe"], capture_output=True).returncode == 0:
+        pytest.skip("the base interpreter imports dqpipe itself")
+    env = {**os.environ, "PATH": f"{tmp_path}:/usr/bin:/bin"}
+    env.pop("VIRTUAL_ENV", None)
+    for script in ("grid-status", "paper-grid", "paper-table"):
+        result = subprocess.run([str(ROOT / "scripts" / script)], capture_output=True, text=True, env=env,
+                                timeout=60)
+        assert result.returncode == 2 and not result.stdout, script
+        assert result.stderr.splitlines() == [
+            f"error: {python} cannot import dqpipe: activate the environment you installed it in (README: Install)"]
