@@ -22,6 +22,11 @@ will make it; if far below, the signal is lost in the RL training. Run from the 
     python benchmarks/probe_target.py --snapshots 6000 --yaw-offset 1.57   # posed scenes, not episodes
     python benchmarks/probe_target.py --model runs/NAME/models/finetune/best_model.zip   # a trained agent's head
     python benchmarks/probe_target.py --model M --rollouts agent --replay-buffer runs/NAME/models/finetune/checkpoint/replay_buffer.pkl
+    python benchmarks/probe_target.py --input-center --frames-cache /tmp/probe.npz ...   # pixels centred on 0
+
+``encoder_filters`` counts the dead and dormant filters of each conv layer on the held-out frames
+(``dqpipe.learn.dormant``), after training and (``_at_init``) before it. ``--input-center`` gives the first conv
+x / 255 - 0.5 instead of x / 255 (folded into its bias): an experiment here only, the library's encoder is unchanged.
 
 With ``--model`` nothing is trained: the agent's own aux head (``sac.encoder`` aux or aux_only) is measured on
 the same held-out frames, beside the mean target, so the RL-trained estimate can be set against the bound.
@@ -42,7 +47,8 @@ import torch as th
 from gymnasium import spaces
 
 from dqpipe.env import ReachEnv
-from dqpipe.learn.encoder import POOLS
+from dqpipe.learn.dormant import conv_activity
+from dqpipe.learn.encoder import POOLS, InputScaledConv2d
 from dqpipe.learn.policy import (
     AUX_FRAMES,
     ERROR_POSITION_SCALE,
@@ -54,6 +60,17 @@ from dqpipe.learn.snapshots import SnapshotPoses, collect_snapshots
 from dqpipe.profile import params_with
 from dqpipe.sim.cameras import CAMERA_NAMES
 from dqpipe.task import episode_list
+
+
+class CenteredInputConv2d(InputScaledConv2d):
+    """The first conv on ``input_scale · x - 0.5``: pixels centred on 0, so a filter's response no longer rides on
+    the images' mean brightness (unpadded convs: the offset folds exactly into the bias)."""
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        bias = self.bias - 0.5 * self.weight.sum(dim=(1, 2, 3))
+        return th.nn.functional.conv2d(x, self.weight * self.input_scale, bias, self.stride, self.padding,
+                                       self.dilation, self.groups)
+
 
 PHASES = {"first_frame": lambda t, n: t == 0, "last_10_frames": lambda t, n: t >= n - 10, "all_frames": lambda t, n: True}
 
@@ -209,10 +226,14 @@ def main() -> None:
     parser.add_argument("--rollouts", choices=("oracle", "agent"), default="oracle",
                         help="whose episodes give the held-out frames: the noisy oracle's or (with --model) the "
                              "agent's own; the TCP's own error on them is reported beside the head's")
+    parser.add_argument("--input-center", action="store_true",
+                        help="the first conv sees x / 255 - 0.5 (this probe only; see the module docstring)")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     if (args.rollouts == "agent" or args.replay_buffer) and not args.model:
         parser.error("--rollouts agent and --replay-buffer need --model")
+    if args.input_center and args.model:
+        parser.error("--input-center trains a new encoder: it does not go with --model")
     th.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     params = params_with(args.params, args.assignments)
@@ -285,6 +306,12 @@ def main() -> None:
             encoder_pool=args.encoder_pool or params.sac.encoder_pool,
             encoder_image_groups=len(CAMERA_NAMES),
         )
+    if args.input_center:
+        first = policy.encoder.convs[0]
+        assert type(first) is InputScaledConv2d and first.padding == (0, 0)
+        first.__class__ = CenteredInputConv2d  # same parameters, so the optimizer built above still holds them
+    test_images = th.as_tensor(test["images"])
+    filters_at_init = conv_activity(policy.encoder, test_images)
     images = th.as_tensor(train["images"])
     tcp, target = th.as_tensor(train["tcp"]), th.as_tensor(train["target"])
     optimizer = policy.critic.optimizer  # encoder + aux head (the Q heads get no gradient here)
@@ -313,7 +340,9 @@ def main() -> None:
         "rollouts": args.rollouts,
         "yaw_offset_rad": args.yaw_offset,
         "aux_frame": policy.aux_frame,
-        "encoder": {"pool": policy.encoder_pool, "channels": policy.encoder_channels},
+        "encoder": {"pool": policy.encoder_pool, "channels": policy.encoder_channels, "input_center": args.input_center},
+        "encoder_filters": [f.line() for f in conv_activity(policy.encoder, test_images)],
+        "encoder_filters_at_init": [f.line() for f in filters_at_init],
         "updates": args.updates,
         "aux_loss_median": {f"updates_{i}_{i + 500}": round(float(np.median(losses[i:i + 500])), 4)
                             for i in range(0, args.updates, 500)},
