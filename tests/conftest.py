@@ -68,3 +68,10 @@ def small_params(base_params):
     scene = dataclasses.replace(base_params.scene, camera_resolution=32)
     objects = dataclasses.replace(base_params.objects, pretrain=SCENE_OBJECTS[:1], train=SCENE_OBJECTS, held_out=())
     return dataclasses.replace(base_params, scene=scene, objects=objects)
+
+
+@pytest.fixture(scope="session")
+def short_episode_params(small_params):
+    """``small_params`` with 4-step episodes and a tiny SAC, for tests that run saved agents in the scene."""
+    return dataclasses.replace(small_params, env=dataclasses.replace(small_params.env, max_steps=4),
+                               sac=dataclasses.replace(small_params.sac, batch_size=8, buffer_size=100, torch_threads=1))

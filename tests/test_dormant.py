@@ -1,6 +1,5 @@
 """Dead and dormant encoder filters: counted on known weights, and measured for a real agent in the real scene."""
 
-import dataclasses
 import json
 
 import pytest
@@ -49,16 +48,10 @@ def test_dead_filters_are_among_the_dormant_ones(seed, tau):
 
 
 @pytest.fixture(scope="module")
-def dormant_params(small_params):
-    return dataclasses.replace(small_params, env=dataclasses.replace(small_params.env, max_steps=3),
-                               sac=dataclasses.replace(small_params.sac, batch_size=8, buffer_size=100, torch_threads=1))
-
-
-@pytest.fixture(scope="module")
-def saved_model(dormant_params, scene_assets, tmp_path_factory):
-    env = ReachEnv(params=dormant_params, object_ids=dormant_params.objects.train, scene_dir=scene_assets.scene_dir,
+def saved_model(short_episode_params, scene_assets, tmp_path_factory):
+    env = ReachEnv(params=short_episode_params, object_ids=short_episode_params.objects.train, scene_dir=scene_assets.scene_dir,
                    objects_manifest=scene_assets.objects_manifest, privileged=True)
-    model = make_agent(env, dormant_params.sac, 7)
+    model = make_agent(env, short_episode_params.sac, 7)
     env.close()
     with th.no_grad():  # a "trained" encoder with two filters known dead
         model.policy.encoder.convs[0].weight[:2] = -model.policy.encoder.convs[0].weight[:2].abs()
@@ -68,17 +61,17 @@ def saved_model(dormant_params, scene_assets, tmp_path_factory):
     return path
 
 
-def test_the_agents_frames_go_through_its_encoder_and_a_fresh_one(dormant_params, scene_assets, saved_model):
+def test_the_agents_frames_go_through_its_encoder_and_a_fresh_one(short_episode_params, scene_assets, saved_model):
     state = th.random.get_rng_state()
-    [result] = measure(dormant_params, [saved_model], scene_dir=scene_assets.scene_dir,
+    [result] = measure(short_episode_params, [saved_model], scene_dir=scene_assets.scene_dir,
                        objects_manifest=scene_assets.objects_manifest, episodes=2)
     assert th.equal(th.random.get_rng_state(), state)  # the fresh encoder's seeding leaves the caller's stream alone
-    assert result["frames"] == 2 * dormant_params.env.max_steps  # every observation acted on, the resets among them
+    assert result["frames"] == 2 * short_episode_params.env.max_steps  # every observation acted on, the resets among them
     assert result["trained"][0]["dead"] >= 2 and result["fresh"][0]["filters"] == result["trained"][0]["filters"]
     assert len(result["trained"]) == len(result["fresh"]) == 3
 
 
-def test_the_fresh_encoder_is_the_models_shape_and_repeats_with_its_seed(dormant_params, saved_model):
+def test_the_fresh_encoder_is_the_models_shape_and_repeats_with_its_seed(short_episode_params, saved_model):
     from dqpipe.learn.agent import ImageSAC
 
     policy = ImageSAC.load(str(saved_model), device="cpu").policy
@@ -88,14 +81,14 @@ def test_the_fresh_encoder_is_the_models_shape_and_repeats_with_its_seed(dormant
     assert not th.equal(first.convs[0].weight, other.convs[0].weight)
 
 
-def test_the_command_prints_each_layer_and_writes_the_json(dormant_params, scene_assets, saved_model, tmp_path, capsys,
+def test_the_command_prints_each_layer_and_writes_the_json(short_episode_params, scene_assets, saved_model, tmp_path, capsys,
                                                            monkeypatch):
-    monkeypatch.setattr("dqpipe.learn.dormant.load_params", lambda _path: dormant_params)
+    monkeypatch.setattr("dqpipe.learn.dormant.load_params", lambda _path: short_episode_params)
     out = tmp_path / "dormant.json"
     assert main([str(saved_model), "--scene-dir", str(scene_assets.scene_dir), "--objects-manifest",
                  str(scene_assets.objects_manifest), "--episodes", "1", "--json", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "(3 frames of 1 episode)" in printed and "trained conv 0:" in printed and "fresh (seed" in printed
+    assert "(4 frames of 1 episode)" in printed and "trained conv 0:" in printed and "fresh (seed" in printed
     assert json.loads(out.read_text())[0]["trained"][0]["dead"] >= 2
 
 
@@ -104,8 +97,8 @@ def test_the_command_prints_each_layer_and_writes_the_json(dormant_params, scene
     (["--episodes", "0"], "--episodes must be >= 1"),
     (["--tau", "1.5"], "--tau must be in [0, 1)"),
 ])
-def test_bad_input_gets_one_line_with_the_fix(dormant_params, saved_model, tmp_path, capsys, monkeypatch, argv, fix):
-    monkeypatch.setattr("dqpipe.learn.dormant.load_params", lambda _path: dormant_params)
+def test_bad_input_gets_one_line_with_the_fix(short_episode_params, saved_model, tmp_path, capsys, monkeypatch, argv, fix):
+    monkeypatch.setattr("dqpipe.learn.dormant.load_params", lambda _path: short_episode_params)
     if argv[0].startswith("--"):
         argv = [str(saved_model), *argv]
     out = tmp_path / "dormant.json"

@@ -1,6 +1,5 @@
 """Evaluation videos: real agents on the real scene, written as GIFs that fit the commit limit."""
 
-import dataclasses
 
 import numpy as np
 import pytest
@@ -13,32 +12,27 @@ from dqpipe.video import main, render_videos
 
 
 @pytest.fixture(scope="module")
-def video_params(small_params):
-    return dataclasses.replace(small_params, env=dataclasses.replace(small_params.env, max_steps=4),
-                               sac=dataclasses.replace(small_params.sac, batch_size=8, buffer_size=100, torch_threads=1))
-
-
-@pytest.fixture(scope="module")
-def saved_models(video_params, scene_assets, tmp_path_factory):
+def saved_models(short_episode_params, scene_assets, tmp_path_factory):
     """Two untrained agents with different seeds (what they do does not matter, only that they act)."""
     root = tmp_path_factory.mktemp("video_models")
-    env = ReachEnv(params=video_params, object_ids=video_params.objects.train, scene_dir=scene_assets.scene_dir,
+    env = ReachEnv(params=short_episode_params, object_ids=short_episode_params.objects.train,
+                   scene_dir=scene_assets.scene_dir,
                    objects_manifest=scene_assets.objects_manifest, privileged=True)
     paths = {}
     for label, seed in (("dq", 1), ("euler", 2)):
-        make_agent(env, video_params.sac, seed).save(root / f"{label}.zip")
+        make_agent(env, short_episode_params.sac, seed).save(root / f"{label}.zip")
         paths[label] = root / f"{label}.zip"
     env.close()
     return paths
 
 
-def test_one_gif_per_episode_with_both_agents_on_the_same_episode(video_params, scene_assets, saved_models, tmp_path):
-    written = render_videos(video_params, saved_models, tmp_path, scene_dir=scene_assets.scene_dir,
+def test_one_gif_per_episode_with_both_agents_on_the_same_episode(short_episode_params, scene_assets, saved_models, tmp_path):
+    written = render_videos(short_episode_params, saved_models, tmp_path, scene_dir=scene_assets.scene_dir,
                             objects_manifest=scene_assets.objects_manifest, episodes=2, resolution=48)
     assert [w["episode"] for w in written] == [0, 1]
     for item in written:
         with Image.open(item["path"]) as gif:
-            assert gif.n_frames == video_params.env.max_steps + 1  # the reset and every step
+            assert gif.n_frames == short_episode_params.env.max_steps + 1  # the reset and every step
             assert gif.size == (2 * 48, 2 * 48)  # (front | wrist) per agent, one row each
             gif.seek(gif.n_frames - 1)
             last = np.asarray(gif.convert("RGB"))
@@ -46,19 +40,19 @@ def test_one_gif_per_episode_with_both_agents_on_the_same_episode(video_params, 
         assert item["bytes"] < 2 * 1024 * 1024
 
 
-def test_an_oversized_gif_drops_frames_until_it_fits(video_params, scene_assets, saved_models, tmp_path):
-    full = render_videos(video_params, {"dq": saved_models["dq"]}, tmp_path / "full", scene_dir=scene_assets.scene_dir,
+def test_an_oversized_gif_drops_frames_until_it_fits(short_episode_params, scene_assets, saved_models, tmp_path):
+    full = render_videos(short_episode_params, {"dq": saved_models["dq"]}, tmp_path / "full", scene_dir=scene_assets.scene_dir,
                          objects_manifest=scene_assets.objects_manifest, episodes=1, resolution=64)[0]
     limit = full["bytes"] * 3 // 4
-    small = render_videos(video_params, {"dq": saved_models["dq"]}, tmp_path / "small", scene_dir=scene_assets.scene_dir,
+    small = render_videos(short_episode_params, {"dq": saved_models["dq"]}, tmp_path / "small", scene_dir=scene_assets.scene_dir,
                           objects_manifest=scene_assets.objects_manifest, episodes=1, resolution=64, max_bytes=limit)[0]
     assert small["bytes"] <= limit and small["frame_step"] > 1 and small["frames"] < full["frames"]
     assert not list((tmp_path / "small").glob("*.tmp"))
 
 
-def test_bad_model_arguments_get_one_line_with_the_fix(video_params, scene_assets, tmp_path, capsys):
+def test_bad_model_arguments_get_one_line_with_the_fix(short_episode_params, scene_assets, tmp_path, capsys):
     assert main(["--model", "dq", "--out", str(tmp_path)]) == 2
     assert "must be LABEL=PATH" in capsys.readouterr().err
     with pytest.raises(ConfigError, match="not found: run `dvc repro finetune`"):
-        render_videos(video_params, {"dq": tmp_path / "missing.zip"}, tmp_path, scene_dir=scene_assets.scene_dir,
+        render_videos(short_episode_params, {"dq": tmp_path / "missing.zip"}, tmp_path, scene_dir=scene_assets.scene_dir,
                       objects_manifest=scene_assets.objects_manifest)
