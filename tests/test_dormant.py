@@ -49,8 +49,8 @@ def test_dead_filters_are_among_the_dormant_ones(seed, tau):
 
 @pytest.fixture(scope="module")
 def saved_model(short_episode_params, scene_assets, tmp_path_factory):
-    env = ReachEnv(params=short_episode_params, object_ids=short_episode_params.objects.train, scene_dir=scene_assets.scene_dir,
-                   objects_manifest=scene_assets.objects_manifest, privileged=True)
+    env = ReachEnv(params=short_episode_params, object_ids=short_episode_params.objects.train,
+                   scene_dir=scene_assets.scene_dir, objects_manifest=scene_assets.objects_manifest, privileged=True)
     model = make_agent(env, short_episode_params.sac, 7)
     env.close()
     with th.no_grad():  # a "trained" encoder with two filters known dead
@@ -81,8 +81,8 @@ def test_the_fresh_encoder_is_the_models_shape_and_repeats_with_its_seed(short_e
     assert not th.equal(first.convs[0].weight, other.convs[0].weight)
 
 
-def test_the_command_prints_each_layer_and_writes_the_json(short_episode_params, scene_assets, saved_model, tmp_path, capsys,
-                                                           monkeypatch):
+def test_the_command_prints_each_layer_and_writes_the_json(short_episode_params, scene_assets, saved_model, tmp_path,
+                                                           capsys, monkeypatch):
     monkeypatch.setattr("dqpipe.learn.dormant.load_params", lambda _path: short_episode_params)
     out = tmp_path / "dormant.json"
     assert main([str(saved_model), "--scene-dir", str(scene_assets.scene_dir), "--objects-manifest",
@@ -97,7 +97,8 @@ def test_the_command_prints_each_layer_and_writes_the_json(short_episode_params,
     (["--episodes", "0"], "--episodes must be >= 1"),
     (["--tau", "1.5"], "--tau must be in [0, 1)"),
 ])
-def test_bad_input_gets_one_line_with_the_fix(short_episode_params, saved_model, tmp_path, capsys, monkeypatch, argv, fix):
+def test_bad_input_gets_one_line_with_the_fix(short_episode_params, saved_model, tmp_path, capsys, monkeypatch,
+                                              argv, fix):
     monkeypatch.setattr("dqpipe.learn.dormant.load_params", lambda _path: short_episode_params)
     if argv[0].startswith("--"):
         argv = [str(saved_model), *argv]

@@ -1,6 +1,5 @@
 """Evaluation videos: real agents on the real scene, written as GIFs that fit the commit limit."""
 
-
 import numpy as np
 import pytest
 from PIL import Image
