@@ -232,6 +232,60 @@ def test_resumed_run_makes_the_same_next_update_as_the_uninterrupted_one(tiny_pa
         assert torch.equal(live_parameters[key], resumed_parameters[key]), key
 
 
+def test_resumed_run_continues_the_training_episodes_and_warmup_actions_of_the_interrupted_one(
+        tiny_params, scene_assets, tmp_path, monkeypatch):
+    """A run killed right after its checkpoint (mid-episode, inside the random warm-up) and resumed draws the same
+    training episodes and warm-up actions, step for step, as the uninterrupted run: the episode in progress at the
+    checkpoint starts again from its own draws, then the sequence goes on. Before the fix a resume drew the seed's
+    first episodes and actions again, so every session of a long run repeated the first session's episodes."""
+    import dqpipe.env
+
+    draws, actions = [], []
+    sample_episode = dqpipe.env.sample_episode
+    monkeypatch.setattr(dqpipe.env, "sample_episode", lambda *a, **k: draws.append(sample_episode(*a, **k)) or draws[-1])
+    step = dqpipe.env.ReachEnv.step
+    def training_step(env, action):  # the validation env's episodes are given, not drawn: not recorded
+        if env.episode_draw_state is not None:
+            actions.append(np.array(action))
+        return step(env, action)
+
+    monkeypatch.setattr(dqpipe.env.ReachEnv, "step", training_step)
+    # 6 episodes of 8 steps, all random warm-up; the validation flagged at step 20 checkpoints at the rollout's
+    # end (step 21, train_freq 3), five steps into episode 3.
+    params = dataclasses.replace(
+        tiny_params, objects=dataclasses.replace(tiny_params.objects, pretrain=tiny_params.objects.train),
+        sac=dataclasses.replace(tiny_params.sac, learning_starts=48),
+        pretrain=dataclasses.replace(tiny_params.pretrain, steps=48, eval_every=20))
+
+    def training(root):
+        return TrainingRun(params, "pretrain", RunPaths(root / "models" / "pretrain", root / "metrics" / "pretrain"),
+                           scene_dir=scene_assets.scene_dir, objects_manifest=scene_assets.objects_manifest, progress_bar=False)
+
+    training(tmp_path / "uninterrupted").run()
+    uninterrupted_draws, uninterrupted_actions = draws[:], actions[:]
+    assert len(uninterrupted_draws) == 7 and len(uninterrupted_actions) == 48  # 6 episodes and the reset after the last
+    draws.clear(), actions.clear()
+
+    killed = training(tmp_path / "resumed")
+    checkpoint = killed.checkpoint
+
+    def checkpoint_then_die(step, update_pending=False):
+        checkpoint(step, update_pending)
+        raise KeyboardInterrupt  # as a kill right after the checkpoint
+
+    killed.checkpoint = checkpoint_then_die
+    with pytest.raises(KeyboardInterrupt):
+        killed.run()
+    assert killed.last_checkpoint == 21 and len(draws) == 3 and len(actions) == 21
+    resumed = training(tmp_path / "resumed")
+    summary = resumed.run()
+    assert summary["resumed_from_step"] == 21
+    # Episode 3 again from its start (the kill lost its first five steps), then episodes 4-6, the last cut short
+    # at step 48 by the five steps lost.
+    assert draws == uninterrupted_draws[:3] + uninterrupted_draws[2:6]
+    np.testing.assert_array_equal(np.array(actions), np.array(uninterrupted_actions))  # steps 1-21, then 22-48
+
+
 def test_finetuning_starts_from_the_pretrained_state_without_a_random_warmup(tiny_params, scene_assets, tmp_path):
     _, paths = run(tiny_params, "pretrain", tmp_path, scene_assets)
     init_model, _ = pretrained_inputs(paths.run_dir, keep_replay_buffer=False)

@@ -139,10 +139,21 @@ class ReachEnv(gym.Env):
 
     # ---- Gymnasium API ------------------------------------------------------------------------
 
+    episode_draw_state: dict | None = None
+    """The state of ``np_random`` this episode's draws (the spec, then the home-joint noise) started from; None
+    for an episode given by ``options``. Passed back as ``options={"draw_state": ...}``, it starts the same
+    episode again: a resumed training run continues the episode sequence of the run it resumes."""
+
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        """Start an episode; ``options={"episode": EpisodeSpec}`` fixes the draw (evaluation)."""
+        """Start an episode; ``options={"episode": EpisodeSpec}`` fixes the draw (evaluation);
+        ``options={"draw_state": state}`` sets ``np_random`` to ``state`` (see ``episode_draw_state``) first."""
         super().reset(seed=seed)
-        spec = (options or {}).get("episode") or sample_episode(
+        options = options or {}
+        if options.get("draw_state") is not None:
+            self.np_random.bit_generator.state = options["draw_state"]
+        spec = options.get("episode")
+        self.episode_draw_state = None if spec else self.np_random.bit_generator.state
+        spec = spec or sample_episode(
             self.np_random, self.object_ids, self.scene.spawn_center_xy_m, self.scene.spawn_half_extent_m
         )
         if spec.object_id not in self.catalogue:

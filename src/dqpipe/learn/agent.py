@@ -184,6 +184,26 @@ class ImageSAC(SAC):
         finally:
             self.synchronize()
 
+    def rng_state(self) -> dict:
+        """The model's own random streams, for a checkpoint: the behaviour policy's generator, the warm-up's
+        (oracle noise, yaw offsets) and the action space's (SB3's random warm-up actions). ``save`` keeps none of
+        them, and a model rebuilt with the same seed would start each stream again."""
+        return {"behaviour": self.behaviour_generator.get_state(),
+                "warmup": self._warmup_rng.bit_generator.state,
+                "yaw_offset": (self._yaw_offset_episode, self._yaw_offset_rad),
+                "action_space": self.action_space.np_random.bit_generator.state}
+
+    def restore_rng_state(self, state: dict) -> None:
+        """Continue the streams of :meth:`rng_state` (a checkpoint without some of them leaves those seeded)."""
+        if "behaviour" in state:
+            self.behaviour_generator.set_state(state["behaviour"])
+        if "warmup" in state:
+            self._warmup_rng.bit_generator.state = state["warmup"]
+        if "yaw_offset" in state:
+            self._yaw_offset_episode, self._yaw_offset_rad = state["yaw_offset"]
+        if "action_space" in state:
+            self.action_space.np_random.bit_generator.state = state["action_space"]
+
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_background", "_behaviour_policy", "behaviour_generator",
                 "aux_snapshots"]

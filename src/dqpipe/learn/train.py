@@ -18,7 +18,9 @@ Best checkpoint criterion: the highest validation ``success_pose`` rate (final e
 < ``evaluate.success_threshold_rad``); ties go to the lower mean final ``linear_error_m``.
 
 Resume: a killed run re-started with the same inputs continues from its last checkpoint, replay
-buffer included, and says so. An unfinished run lives in a work folder of its own, named by a
+buffer and random streams included, and says so. The training episodes go on in the interrupted run's
+sequence: the episode in progress at the checkpoint starts again from its own draws (its first steps stay in
+the buffer as a fragment), then the next ones follow as they would have. An unfinished run lives in a work folder of its own, named by a
 fingerprint of everything that shapes the run (params, code, stage, initial weights): ``.<stage>.work/
 <fingerprint>/`` beside the run folder (``models/.pretrain.work/...``), or under ``$DQPIPE_WORK_DIR``
 (e.g. for ``dvc queue``, whose temporary workspaces are deleted when an experiment fails). Only a finished
@@ -304,8 +306,12 @@ class TrainingRun:
             if (checkpoint / "rng.pt").exists():
                 rng = torch.load(checkpoint / "rng.pt")
                 torch.set_rng_state(rng["torch"])
-                if "behaviour" in rng:
-                    self.model.behaviour_generator.set_state(rng["behaviour"])
+                self.model.restore_rng_state(rng)
+                # The first reset of the resumed loop starts the episode the checkpoint was taken in again
+                # (its first steps stay in the buffer as a fragment), from the same draws: the training episodes
+                # go on in the sequence of the run resumed instead of starting over from the seed's first.
+                if rng.get("env_draw") is not None:
+                    self.model.get_env().set_options({"draw_state": rng["env_draw"]})
             self.model.num_timesteps = done_steps
             self.model.pending_updates = sac.gradient_steps if state.get("update_pending") else 0
             self.model._episode_num = self.episode_count = int(state["episodes"])
@@ -473,8 +479,9 @@ class TrainingRun:
               f"final error {result['linear_error_m'] * 1000:.1f} mm / {result['angle_error_rad']:.3f} rad", flush=True)
 
     def checkpoint(self, step: int, update_pending: bool = False) -> None:
-        """Save what a resume needs (weights, optimizers, replay buffer, RNGs, logs) at ``step``: at a rollout's
-        end, ``update_pending`` if SB3 updates after it."""
+        """Save what a resume needs (weights, optimizers, replay buffer, logs, and the random streams: torch's, the
+        model's own and the draws of the training env's episode in progress) at ``step``: at a rollout's end,
+        ``update_pending`` if SB3 updates after it."""
         self._flush_episodes()
         self.last_checkpoint = step
         checkpoint = self.paths.checkpoint_dir
@@ -483,8 +490,8 @@ class TrainingRun:
         (checkpoint / "state.json").unlink(missing_ok=True)
         self.model.save(str(checkpoint / "model.zip"))
         self.model.save_replay_buffer(str(checkpoint / "replay_buffer.pkl"))
-        torch.save({"torch": torch.get_rng_state(), "behaviour": self.model.behaviour_generator.get_state()},
-                   checkpoint / "rng.pt")
+        [env_draw] = self.model.get_env().get_attr("episode_draw_state")
+        torch.save({"torch": torch.get_rng_state(), **self.model.rng_state(), "env_draw": env_draw}, checkpoint / "rng.pt")
         write_json_atomic(checkpoint / "state.json", {
             "fingerprint": self.fingerprint, "steps": step, "episodes": self.episode_count, "best": self.best,
             "update_pending": update_pending,
