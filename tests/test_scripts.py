@@ -84,12 +84,18 @@ def test_paper_grid_refuses_a_bad_form_or_precision_before_it_pins_or_starts_any
         result = subprocess.run([str(ROOT / "scripts" / "paper-grid")], capture_output=True, text=True, timeout=60,
                                 env={**os.environ, **env})
         assert result.returncode == 2 and result.stderr.strip() == message and not result.stdout
-    # The grid is fp32; PRECISION=bf16 (a grid of its own) is refused where the machine has no native bf16.
+    # bf16, the pinned grid's precision or a grid of its own, is refused where the machine has no native bf16,
+    # naming what to do instead.
+    precision_pin = ROOT / "results" / "paper-budget" / "grid-precision"
+    pinned_precision = precision_pin.read_text().strip() if precision_pin.exists() else "fp32"
     if not bf16_supported("cpu"):
         result = subprocess.run([str(ROOT / "scripts" / "paper-grid")], capture_output=True, text=True, timeout=60,
                                 env={**os.environ, "PRECISION": "bf16"})
         assert result.returncode == 2 and not result.stdout
-        assert result.stderr.strip().endswith("for scripts/paper-grid: leave PRECISION unset (the grid's fp32)")
+        expected = ("the grid's precision is bf16 (results/paper-budget/grid-precision): continue it on a machine "
+                    "with native bf16, or run an fp32 grid of its own with PRECISION=fp32"
+                    if pinned_precision == "bf16" else "leave PRECISION unset (the grid's fp32)")
+        assert result.stderr.strip().endswith(f"for scripts/paper-grid: {expected}")
     assert (pin.read_text() if pin.exists() else None) == pinned_before
 
 
