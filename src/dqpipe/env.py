@@ -152,10 +152,11 @@ class ReachEnv(gym.Env):
         if options.get("draw_state") is not None:
             self.np_random.bit_generator.state = options["draw_state"]
         spec = options.get("episode")
-        self.episode_draw_state = None if spec else self.np_random.bit_generator.state
-        spec = spec or sample_episode(
-            self.np_random, self.object_ids, self.scene.spawn_center_xy_m, self.scene.spawn_half_extent_m
-        )
+        self.episode_draw_state = None
+        if spec is None:
+            self.episode_draw_state = self.np_random.bit_generator.state
+            spec = sample_episode(self.np_random, self.object_ids, self.scene.spawn_center_xy_m,
+                                  self.scene.spawn_half_extent_m)
         if spec.object_id not in self.catalogue:
             raise ConfigError(f"episode object {spec.object_id!r} is not one of this env's objects: {', '.join(self.object_ids)}")
         self.robot.reset(self.np_random)

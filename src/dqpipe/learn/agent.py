@@ -194,15 +194,11 @@ class ImageSAC(SAC):
                 "action_space": self.action_space.np_random.bit_generator.state}
 
     def restore_rng_state(self, state: dict) -> None:
-        """Continue the streams of :meth:`rng_state` (a checkpoint without some of them leaves those seeded)."""
-        if "behaviour" in state:
-            self.behaviour_generator.set_state(state["behaviour"])
-        if "warmup" in state:
-            self._warmup_rng.bit_generator.state = state["warmup"]
-        if "yaw_offset" in state:
-            self._yaw_offset_episode, self._yaw_offset_rad = state["yaw_offset"]
-        if "action_space" in state:
-            self.action_space.np_random.bit_generator.state = state["action_space"]
+        """Continue the streams of :meth:`rng_state` (a checkpoint resumes only under the code that wrote it)."""
+        self.behaviour_generator.set_state(state["behaviour"])
+        self._warmup_rng.bit_generator.state = state["warmup"]
+        self._yaw_offset_episode, self._yaw_offset_rad = state["yaw_offset"]
+        self.action_space.np_random.bit_generator.state = state["action_space"]
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_background", "_behaviour_policy", "behaviour_generator",

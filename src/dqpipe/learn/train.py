@@ -310,8 +310,7 @@ class TrainingRun:
                 # The first reset of the resumed loop starts the episode the checkpoint was taken in again
                 # (its first steps stay in the buffer as a fragment), from the same draws: the training episodes
                 # go on in the sequence of the run resumed instead of starting over from the seed's first.
-                if rng.get("env_draw") is not None:
-                    self.model.get_env().set_options({"draw_state": rng["env_draw"]})
+                self.model.get_env().set_options({"draw_state": rng["env_draw"]})
             self.model.num_timesteps = done_steps
             self.model.pending_updates = sac.gradient_steps if state.get("update_pending") else 0
             self.model._episode_num = self.episode_count = int(state["episodes"])
