@@ -432,3 +432,7 @@ def test_progress_eta_comes_from_the_last_interval_and_never_from_the_warm_up():
     assert warm == "23.2 steps/s in the warm-up, without updates: ETA after the next validation"
     trained = progress_text(10000, 43500, 5000, 5000 / 2.85, learning_starts=5000)
     assert trained == "2.9 steps/s since the last validation, ETA 196 min"
+    # Fine-tuning's first interval holds a 256-step warm-up in 5 000 steps: it logged "in the warm-up, without
+    # updates", which was true of 5 % of them.
+    partly = progress_text(5000, 16500, 5000, 5000 / 7.4, learning_starts=256)
+    assert partly == "7.4 steps/s, the first 256 in the warm-up without updates: ETA after the next validation"

@@ -154,8 +154,12 @@ def progress_text(step: int, total_steps: int, interval_steps: int, interval_sec
     (before ``learning_starts``) make no updates and run several times faster than the rest, so an interval
     that began in it gives no ETA."""
     rate = interval_steps / max(interval_seconds, 1e-9)
-    if step - interval_steps < learning_starts:
+    warmup_steps = min(learning_starts, step) - (step - interval_steps)
+    if warmup_steps >= interval_steps:
         return f"{rate:.1f} steps/s in the warm-up, without updates: ETA after the next validation"
+    if warmup_steps > 0:  # e.g. fine-tuning's short warm-up at the start of a 5 000-step interval
+        return (f"{rate:.1f} steps/s, the first {warmup_steps} in the warm-up without updates: "
+                "ETA after the next validation")
     eta_min = (total_steps - step) / rate / 60 if rate > 0 else float("nan")
     return f"{rate:.1f} steps/s since the last validation, ETA {eta_min:.0f} min"
 
