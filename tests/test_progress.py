@@ -44,9 +44,16 @@ def test_progress_reports_step_checkpoint_pace_and_eta_of_each_run(tmp_path, cap
     running = {trained.resolve(), warm.resolve()}
     # 43 500 - 8 600 steps left at 3 steps/s: 194 min.
     assert run_progress(trained, results, 600, running).line() == (
-        "dq-eq9-s1: running, pretrain step 8600/43500, checkpoint at 5000, 3.00 steps/s, ETA 194 min")
+        "dq-eq9-s1: running, pretrain step 8600/43500, checkpoint at 5000, 3.0 steps/s, ETA 194 min")
     assert run_progress(warm, results, 600, running).line() == (
-        "euler-eq9-s1: running, pretrain step 4000/43500, checkpoint at none yet, 20.00 steps/s, in the warm-up: no ETA yet")
+        "euler-eq9-s1: running, pretrain step 4000/43500, checkpoint at none yet, "
+        "20.0 steps/s in the warm-up, without updates: no ETA yet")
+    # A window that ends past the warm-up (5 000 steps) still holds some of it: it said "in the warm-up".
+    partly = make_clone(runs, "dq-learn-s1", [(0.0, 3000), (100.0, 5000), (200.0, 7000)], 5000)
+    assert run_progress(partly, results, 600, {partly.resolve()}).line() == (
+        "dq-learn-s1: running, pretrain step 7000/43500, checkpoint at 5000, "
+        "20.0 steps/s, the first 2000 in the warm-up without updates: no ETA yet")
+    shutil.rmtree(partly)
     assert run_progress(trained, results, 600, set()).line() == (
         "dq-eq9-s1: stopped, pretrain step 8600/43500, checkpoint at 5000")
     # A stage setting up (no TensorBoard log, no checkpoint yet) was "step None/43500".

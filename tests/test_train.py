@@ -17,7 +17,7 @@ import torch
 from dqpipe.errors import ConfigError, DqpipeError, RunStopped
 from dqpipe.learn.agent import ImageSAC
 from dqpipe.learn.compute import describe
-from dqpipe.learn.train import RunPaths, TrainingRun, pretrained_inputs, progress_text
+from dqpipe.learn.train import RunPaths, TrainingRun, pretrained_inputs
 
 
 @pytest.fixture(scope="module")
@@ -423,16 +423,3 @@ def test_a_run_with_snapshots_trains_its_aux_head_on_the_stage_s_posed_scenes(ti
     for field in ("images", "tcp", "target"):
         assert torch.equal(getattr(cached.model.aux_snapshots, field), getattr(snapshots, field)), field
     assert np.array_equal(cached.model.aux_snapshots.object_index, snapshots.object_index)
-
-
-def test_progress_eta_comes_from_the_last_interval_and_never_from_the_warm_up():
-    # A paper-budget run logged "23.2 steps/s, ETA 28 min" at step 5 000 from its warm-up (no updates); it then
-    # trained at 2.85 steps/s (~3.5 h left).
-    warm = progress_text(5000, 43500, 5000, 215.5, learning_starts=5000)
-    assert warm == "23.2 steps/s in the warm-up, without updates: ETA after the next validation"
-    trained = progress_text(10000, 43500, 5000, 5000 / 2.85, learning_starts=5000)
-    assert trained == "2.9 steps/s since the last validation, ETA 196 min"
-    # Fine-tuning's first interval holds a 256-step warm-up in 5 000 steps: it logged "in the warm-up, without
-    # updates", which was true of 5 % of them.
-    partly = progress_text(5000, 16500, 5000, 5000 / 7.4, learning_starts=256)
-    assert partly == "7.4 steps/s, the first 256 in the warm-up without updates: ETA after the next validation"

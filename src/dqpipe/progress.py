@@ -4,8 +4,8 @@ Per run: its state (running: ``dvc repro`` or a stage process works in the clone
 the clone's commit's ``eval.json``; stopped: neither), the stage it is in (after the training stages, the last one
 that finished: its ``metrics/<stage>/summary.json``), the env step it reached (its TensorBoard log, which
 SB3 writes every few episodes), the step of its last checkpoint (what a resume continues from), its pace over the
-last ``window_s`` seconds of that log, and the ETA of the stage at that pace. A pace measured (partly) in the
-warm-up, whose steps make no updates and run several times faster, gives no ETA.
+last ``window_s`` seconds of that log, and the ETA of the stage at that pace (``dqpipe.pace``: none from a window
+that holds warm-up steps).
 
     python -m dqpipe.progress [--runs-dir runs] [--results-dir results/paper-budget/runs] [--window-s 600]
 
@@ -23,6 +23,7 @@ from pathlib import Path
 
 from dqpipe.config import load_params
 from dqpipe.errors import DqpipeError
+from dqpipe.pace import pace_text
 
 STAGES = ("pretrain", "finetune")
 
@@ -36,7 +37,8 @@ class RunProgress:
     total_steps: int | None = None
     checkpoint_step: int | None = None  # env steps of its last checkpoint (a resume starts there)
     steps_per_s: float | None = None  # over the last window of the log
-    eta_min: float | None = None  # the stage's remaining steps at that pace, minutes
+    window_start: int | None = None  # the env step that window starts at
+    learning_starts: int | None = None  # the stage's warm-up ends at this env step (dqpipe.pace)
     finished_stage: str | None = None  # with no training stage in progress: the last one that finished
 
     def line(self) -> str:
@@ -50,8 +52,8 @@ class RunProgress:
         parts = [f"{self.name}: {self.state}, {self.stage} step {self.step}/{self.total_steps}",
                  f"checkpoint at {self.checkpoint_step if self.checkpoint_step is not None else 'none yet'}"]
         if self.steps_per_s is not None:
-            eta = f"ETA {self.eta_min:.0f} min" if self.eta_min is not None else "in the warm-up: no ETA yet"
-            parts.append(f"{self.steps_per_s:.2f} steps/s, {eta}")
+            parts.append(pace_text(self.steps_per_s, self.window_start, self.step, self.total_steps,
+                                   self.learning_starts, "", "no ETA yet"))
         return ", ".join(parts)
 
 
@@ -121,8 +123,8 @@ def run_progress(clone: Path, results_dir: Path, window_s: float = 600.0,
         if rate is None:
             return RunProgress(clone.name, state, stage, step, total, checkpoint)
         steps_per_s, window_start = rate
-        eta = (total - step) / steps_per_s / 60 if window_start >= learning_starts[stage] and steps_per_s > 0 else None
-        return RunProgress(clone.name, state, stage, step, total, checkpoint, steps_per_s, eta)
+        return RunProgress(clone.name, state, stage, step, total, checkpoint, steps_per_s, window_start,
+                           learning_starts[stage])
     finished_stages = [stage for stage in STAGES if (clone / "metrics" / stage / "summary.json").exists()]
     if finished_stages:
         return RunProgress(clone.name, state, finished_stage=finished_stages[-1])

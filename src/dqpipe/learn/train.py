@@ -61,6 +61,7 @@ from dqpipe.io import replace_dir, write_json_atomic, write_text_atomic
 from dqpipe.learn.agent import make_agent
 from dqpipe.learn.compute import describe
 from dqpipe.learn.snapshots import SnapshotPoses, SnapshotSet, collect_snapshots
+from dqpipe.pace import pace_text
 from dqpipe.task import episode_list
 
 STAGES = ("pretrain", "finetune")
@@ -146,22 +147,6 @@ class _CsvLog:
             rows = [r for r in csv.DictReader(handle) if int(r["step"]) <= step]
         text = ",".join(self.fields) + "\n" + "".join(",".join(str(r[f]) for f in self.fields) + "\n" for r in rows)
         write_text_atomic(self.path, text)
-
-
-def progress_text(step: int, total_steps: int, interval_steps: int, interval_seconds: float, learning_starts: int) -> str:
-    """The pace of the last ``interval_steps`` env steps (ending at ``step``, taking ``interval_seconds`` of wall
-    time) and the ETA of the remaining steps at that pace, in minutes. The warm-up's steps
-    (before ``learning_starts``) make no updates and run several times faster than the rest, so an interval
-    that began in it gives no ETA."""
-    rate = interval_steps / max(interval_seconds, 1e-9)
-    warmup_steps = min(learning_starts, step) - (step - interval_steps)
-    if warmup_steps >= interval_steps:
-        return f"{rate:.1f} steps/s in the warm-up, without updates: ETA after the next validation"
-    if warmup_steps > 0:  # e.g. fine-tuning's short warm-up at the start of a 5 000-step interval
-        return (f"{rate:.1f} steps/s, the first {warmup_steps} in the warm-up without updates: "
-                "ETA after the next validation")
-    eta_min = (total_steps - step) / rate / 60 if rate > 0 else float("nan")
-    return f"{rate:.1f} steps/s since the last validation, ETA {eta_min:.0f} min"
 
 
 class _TrainingCallback(BaseCallback):
@@ -475,7 +460,8 @@ class TrainingRun:
         self.checkpoint(step, update_pending)
         since, since_step = getattr(self, "_interval", (time.perf_counter(), step))
         now = time.perf_counter()
-        pace = progress_text(step, self.section.steps, step - since_step, now - since, self.model.learning_starts)
+        pace = pace_text((step - since_step) / max(now - since, 1e-9), since_step, step, self.section.steps,
+                         self.model.learning_starts, " since the last validation", "ETA after the next validation")
         self._interval = (now, step)  # the next interval includes this validation and checkpoint
         print(f"{self.stage}: step {step}/{self.section.steps} ({pace}): "
               f"validation success_pose {result['success_pose']:.2f}, "
