@@ -7,10 +7,12 @@ import numpy as np
 import pytest
 
 from dqpipe.env import ReachEnv
+from dqpipe.errors import ConfigError
 from dqpipe.evaluate import evaluate_agent, oracle_policy, run_episode
-from dqpipe.stats import interval
+from dqpipe.learn.agent import make_agent
 from dqpipe.learn.train import RunPaths, TrainingRun
 from dqpipe.manipulation import grasp_and_carry_home
+from dqpipe.stats import interval
 from dqpipe.tables import write_rows_csv
 from dqpipe.task import EpisodeSpec, episode_list
 
@@ -31,6 +33,19 @@ def tiny_model(small_params, scene_assets, tmp_path_factory):
     TrainingRun(params, "finetune", RunPaths(root / "run", root / "metrics"), scene_dir=scene_assets.scene_dir,
                 objects_manifest=scene_assets.objects_manifest, progress_bar=False).run()
     return params, root / "run" / "best_model.zip"
+
+
+def test_a_model_of_another_image_size_gets_one_line_with_the_fix(short_episode_params, scene_assets, tmp_path):
+    # A 32 px model evaluated under 48 px params failed deep in SB3's predict with a traceback.
+    env = ReachEnv(params=short_episode_params, object_ids=short_episode_params.objects.train,
+                   scene_dir=scene_assets.scene_dir, objects_manifest=scene_assets.objects_manifest)
+    make_agent(env, short_episode_params.sac, 7).save(tmp_path / "agent.zip")
+    env.close()
+    params = dataclasses.replace(short_episode_params,
+                                 scene=dataclasses.replace(short_episode_params.scene, camera_resolution=48))
+    with pytest.raises(ConfigError, match="sees 32 px images but scene.camera_resolution is 48: pass the --params"):
+        evaluate_agent(params, tmp_path / "agent.zip", scene_dir=scene_assets.scene_dir,
+                       objects_manifest=scene_assets.objects_manifest)
 
 
 @pytest.mark.slow

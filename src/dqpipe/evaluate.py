@@ -170,13 +170,14 @@ def evaluate_agent(params, model_path, *, scene_dir, objects_manifest) -> tuple[
 
     from dqpipe.env import ReachEnv
     from dqpipe.errors import AssetError
-    from dqpipe.learn.agent import ImageSAC
+    from dqpipe.learn.agent import load_agent
 
     model_path = Path(model_path)
     if not model_path.exists():
         raise AssetError(f"{model_path} not found: run `dvc repro finetune` first")
     started = time.perf_counter()
-    model = ImageSAC.load(model_path, device="cpu" if params.sac.device == "auto" else params.sac.device)
+    model = load_agent(model_path, params.scene.camera_resolution,
+                       device="cpu" if params.sac.device == "auto" else params.sac.device)
     privileged = "target" in model.observation_space.spaces
     settings = {
         "grasp": True,

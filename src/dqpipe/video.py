@@ -92,7 +92,7 @@ def render_videos(params: Params, models: dict[str, Path], out_dir: Path, *, sce
     """One GIF per episode under ``out_dir``, the models stacked in the order given; returns what was written."""
     from dqpipe.env import ReachEnv
     from dqpipe.evaluate import evaluation_episodes
-    from dqpipe.learn.agent import ImageSAC
+    from dqpipe.learn.agent import load_agent
 
     if not models:
         raise ConfigError("no model given: pass --model LABEL=PATH (once per agent to compare)")
@@ -100,7 +100,7 @@ def render_videos(params: Params, models: dict[str, Path], out_dir: Path, *, sce
     for label, path in models.items():
         if not Path(path).exists():
             raise ConfigError(f"model {path} not found: run `dvc repro finetune` (or give another --model {label}=PATH)")
-        loaded[label] = ImageSAC.load(str(path), device="cpu")
+        loaded[label] = load_agent(path, params.scene.camera_resolution)
     specs = evaluation_episodes(params, params.objects.train)[:episodes]
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
@@ -110,10 +110,6 @@ def render_videos(params: Params, models: dict[str, Path], out_dir: Path, *, sce
             privileged = "target" in model.observation_space.spaces
             envs[label] = ReachEnv(params=params, object_ids=params.objects.train, scene_dir=scene_dir,
                                    objects_manifest=objects_manifest, privileged=privileged)
-            resolution_seen = model.observation_space["images"].shape[-1]
-            if resolution_seen != params.scene.camera_resolution:
-                raise ConfigError(f"model {label} sees {resolution_seen} px images but scene.camera_resolution is "
-                                  f"{params.scene.camera_resolution}: pass the --params it was trained with")
         for index, spec in enumerate(specs):
             rows = [episode_frames(envs[label], model, spec, label, resolution) for label, model in loaded.items()]
             length = max(len(r) for r in rows)

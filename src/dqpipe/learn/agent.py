@@ -30,6 +30,7 @@ from __future__ import annotations
 import copy
 import threading
 from collections.abc import Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -485,3 +486,16 @@ def make_agent(
         seed=seed,
         device=torch_device,
     )
+
+
+def load_agent(path: str | Path, camera_resolution: int, device: str = "cpu") -> ImageSAC:
+    """A saved ``ImageSAC`` (e.g. ``models/finetune/best_model.zip``), checked against the scene it will see: its
+    images are ``camera_resolution`` pixels square (``params.scene.camera_resolution``), or a ``ConfigError`` naming
+    the fix (a model's input size is fixed when it is trained). The caller checks that ``path`` exists, with its own
+    hint for making one."""
+    model = ImageSAC.load(str(path), device=device)
+    resolution_seen = model.observation_space["images"].shape[-1]
+    if resolution_seen != camera_resolution:
+        raise ConfigError(f"model {path} sees {resolution_seen} px images but scene.camera_resolution is "
+                          f"{camera_resolution}: pass the --params it was trained with")
+    return model

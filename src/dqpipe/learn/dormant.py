@@ -110,7 +110,7 @@ def measure(params: Params, model_paths: Sequence[Path], *, scene_dir: Path, obj
     """For each model: its frames and, on them, its encoder's layers beside a fresh encoder's (seed ``params.seed``)."""
     from dqpipe.env import ReachEnv
     from dqpipe.evaluate import evaluation_episodes
-    from dqpipe.learn.agent import ImageSAC
+    from dqpipe.learn.agent import load_agent
 
     if episodes < 1:
         raise ConfigError("--episodes must be >= 1")
@@ -122,11 +122,7 @@ def measure(params: Params, model_paths: Sequence[Path], *, scene_dir: Path, obj
     specs = evaluation_episodes(params, params.objects.train)[:episodes]
     results = []
     for path in model_paths:
-        model = ImageSAC.load(str(path), device="cpu")
-        resolution_seen = model.observation_space["images"].shape[-1]
-        if resolution_seen != params.scene.camera_resolution:
-            raise ConfigError(f"model {path} sees {resolution_seen} px images but scene.camera_resolution is "
-                              f"{params.scene.camera_resolution}: pass the --params it was trained with")
+        model = load_agent(path, params.scene.camera_resolution)
         env = ReachEnv(params=params, object_ids=params.objects.train, scene_dir=scene_dir,
                        objects_manifest=objects_manifest, privileged="target" in model.observation_space.spaces)
         try:
