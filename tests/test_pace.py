@@ -1,9 +1,9 @@
-"""dqpipe.pace: a training stage's pace and ETA, never from a window that holds warm-up steps."""
+"""dqpipe.learn.pace: a training stage's pace and ETA, never from a window that holds warm-up steps."""
 
 from hypothesis import given
 from hypothesis import strategies as st
 
-from dqpipe.pace import eta_min, pace_text, warmup_steps_in
+from dqpipe.learn.pace import eta_min, pace_text, warmup_steps_in
 
 LOG = (" since the last validation", "ETA after the next validation")  # as the training log words it
 

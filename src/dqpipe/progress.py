@@ -4,7 +4,7 @@ Per run: its state (running: ``dvc repro`` or a stage process works in the clone
 the clone's commit's ``eval.json``; stopped: neither), the stage it is in (after the training stages, the last one
 that finished: its ``metrics/<stage>/summary.json``), the env step it reached (its TensorBoard log, which
 SB3 writes every few episodes), the step of its last checkpoint (what a resume continues from), its pace over the
-last ``window_s`` seconds of that log, and the ETA of the stage at that pace (``dqpipe.pace``: none from a window
+last ``window_s`` seconds of that log, and the ETA of the stage at that pace (``dqpipe.learn.pace``: none from a window
 that holds warm-up steps).
 
     python -m dqpipe.progress [--runs-dir runs] [--results-dir results/paper-budget/runs] [--window-s 600]
@@ -23,7 +23,7 @@ from pathlib import Path
 
 from dqpipe.config import load_params
 from dqpipe.errors import DqpipeError
-from dqpipe.pace import pace_text
+from dqpipe.learn.pace import pace_text
 
 STAGES = ("pretrain", "finetune")
 
@@ -38,7 +38,7 @@ class RunProgress:
     checkpoint_step: int | None = None  # env steps of its last checkpoint (a resume starts there)
     steps_per_s: float | None = None  # over the last window of the log
     window_start: int | None = None  # the env step that window starts at
-    learning_starts: int | None = None  # the stage's warm-up ends at this env step (dqpipe.pace)
+    learning_starts: int | None = None  # the stage's warm-up ends at this env step (dqpipe.learn.pace)
     finished_stage: str | None = None  # with no training stage in progress: the last one that finished
 
     def line(self) -> str:

@@ -60,8 +60,8 @@ from dqpipe.evaluate import agent_policy, run_episodes, summarize_reach
 from dqpipe.io import replace_dir, write_json_atomic, write_text_atomic
 from dqpipe.learn.agent import make_agent
 from dqpipe.learn.compute import describe
+from dqpipe.learn.pace import pace_text
 from dqpipe.learn.snapshots import SnapshotPoses, SnapshotSet, collect_snapshots
-from dqpipe.pace import pace_text
 from dqpipe.task import episode_list
 
 STAGES = ("pretrain", "finetune")
