@@ -56,6 +56,11 @@ def test_progress_reports_step_checkpoint_pace_and_eta_of_each_run(tmp_path, cap
     shutil.rmtree(partly)
     assert run_progress(trained, results, 600, set()).line() == (
         "dq-eq9-s1: stopped, pretrain step 8600/43500, checkpoint at 5000")
+    # Stopped with a checkpoint saved after the last log: it said "step 25920/43500, checkpoint at 26040".
+    ahead = make_clone(runs, "dq-eq9-s2", [(0.0, 0), (100.0, 25920)], 26040)
+    assert run_progress(ahead, results, 600, set()).line() == (
+        "dq-eq9-s2: stopped, pretrain step 26040/43500, checkpoint at 26040")
+    shutil.rmtree(ahead)
     # A stage setting up (no TensorBoard log, no checkpoint yet) was "step None/43500".
     starting = make_clone(runs, "dq-learn-s1", [], None)
     assert run_progress(starting, results, 600, {starting.resolve()}).line() == (

@@ -118,7 +118,8 @@ def run_progress(clone: Path, results_dir: Path, window_s: float = 600.0,
         checkpoint = int(json.loads(state_file.read_text())["steps"]) if state_file.exists() else None
         event_files = sorted((work[-1] / "run" / "tb").glob("*/events.out.tfevents.*"), key=lambda f: f.stat().st_mtime)
         events = tensorboard_steps(event_files[-1]) if event_files else []
-        step = events[-1][1] if events else checkpoint
+        # SB3 logs every few episodes, so a checkpoint saved (e.g. at a stop) after the last log is further on.
+        step = max((s for s in (events[-1][1] if events else None, checkpoint) if s is not None), default=None)
         rate = pace(events, window_s) if state == "running" else None
         if rate is None:
             return RunProgress(clone.name, state, stage, step, total, checkpoint)
