@@ -2,7 +2,13 @@ import os
 
 import pytest
 
-from dqpipe.io import atomic_dir, write_json_atomic, write_text_atomic
+from dqpipe.io import (
+    atomic_dir,
+    completed_dir,
+    remove_unfinished_dirs,
+    write_json_atomic,
+    write_text_atomic,
+)
 
 
 def test_atomic_files_and_folders_get_ordinary_permissions(tmp_path):
@@ -27,3 +33,21 @@ def test_a_failed_write_leaves_the_old_output_and_no_temporary(tmp_path):
     assert not (tmp_path / "dir").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.txt"]
     assert (tmp_path / "out.txt").read_text() == "old"
+
+
+def test_a_kill_at_any_point_of_a_folder_swap_leaves_the_last_complete_folder(tmp_path):
+    target = tmp_path / "checkpoint"
+    assert completed_dir(target) is None
+    with atomic_dir(target) as staging:
+        (staging / "step").write_text("1")
+    assert completed_dir(target) == target
+    # A kill between the swap's two renames: only the old copy is left, beside the new one's temporary.
+    os.replace(target, tmp_path / ".checkpoint.old")
+    (tmp_path / ".checkpoint.abc123.tmp").mkdir()
+    assert (completed_dir(target) / "step").read_text() == "1"
+    # The next write clears what the kill left: its temporaries (one writer at a time) and the old copy.
+    remove_unfinished_dirs(target)
+    with atomic_dir(target) as staging:
+        (staging / "step").write_text("2")
+    assert (completed_dir(target) / "step").read_text() == "2"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint"]

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ import torch
 
 from dqpipe.errors import ConfigError, DqpipeError, RunStopped
 from dqpipe.learn.agent import ImageSAC
+from dqpipe.learn.checkpoint import latest_checkpoint
 from dqpipe.learn.compute import describe
 from dqpipe.learn.train import RunPaths, TrainingRun, pretrained_inputs
 
@@ -326,6 +328,37 @@ def test_finetuning_can_warm_up_on_oracle_demonstrations_of_the_new_objects(tiny
     cosine = (towards * moved).sum(axis=1) / (np.linalg.norm(towards, axis=1) * np.linalg.norm(moved, axis=1) + 1e-9)
     # Uniform random actions would point within 60 degrees of the target in about a third of the steps.
     assert far.sum() >= 4 and (cosine[far] > 0.5).mean() >= 0.8
+
+
+def test_a_kill_while_a_checkpoint_is_written_keeps_the_last_one_to_resume(tiny_params, scene_assets, tmp_path,
+                                                                           monkeypatch):
+    """Writing the replay buffer takes seconds at the full budget. The checkpoint was rewritten in place, its state
+    file deleted first: a kill then left no checkpoint, and the re-run started the whole stage over."""
+    paths = RunPaths(tmp_path / "models" / "pretrain", tmp_path / "metrics" / "pretrain")
+    first = TrainingRun(tiny_params, "pretrain", paths, scene_dir=scene_assets.scene_dir,
+                        objects_manifest=scene_assets.objects_manifest, progress_bar=False)
+    first.stop_signal = "SIGTERM"  # stops at its first episode's end, with a checkpoint
+    with pytest.raises(RunStopped):
+        first.run()
+    _, stopped_at = latest_checkpoint(first.paths.checkpoint_dir)
+    stopped_at = stopped_at["steps"]
+
+    class Killed(BaseException):
+        pass
+
+    def killed_while_writing(model, path):
+        Path(path).write_bytes(b"half")
+        raise Killed
+
+    # The resumed run is killed in its next checkpoint (the validation at step 24 or the last one).
+    monkeypatch.setattr(ImageSAC, "save_replay_buffer", killed_while_writing)
+    with pytest.raises(Killed):
+        run(tiny_params, "pretrain", tmp_path, scene_assets)
+    monkeypatch.undo()
+    folder, state = latest_checkpoint(first.paths.checkpoint_dir)
+    assert state["steps"] == stopped_at and (folder / "replay_buffer.pkl").stat().st_size > len(b"half")
+    summary, _ = run(tiny_params, "pretrain", tmp_path, scene_assets)
+    assert summary["resumed_from_step"] == stopped_at and summary["steps"] >= tiny_params.pretrain.steps
 
 
 def test_runs_of_other_params_leave_an_unfinished_run_to_resume(tiny_params, scene_assets, tmp_path, capsys):

@@ -64,17 +64,34 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
     _swap_into(tmp, path)
 
 
+def remove_unfinished_dirs(path: str | Path) -> None:
+    """Delete the temporary folders that killed :func:`atomic_dir` writes to ``path`` left beside it (an error
+    removes its own). Only for a ``path`` that one process writes at a time."""
+    path = Path(path)
+    for unfinished in path.parent.glob(f".{path.name}.*.tmp"):
+        shutil.rmtree(unfinished, ignore_errors=True)
+
+
+def _old_copy(path: Path) -> Path:
+    return path.with_name(f".{path.name}.old")
+
+
+def completed_dir(path: str | Path) -> Path | None:
+    """The folder :func:`atomic_dir` last completed at ``path``: ``path``, else its old copy (a kill between the
+    swap's two renames leaves only that), else None."""
+    path = Path(path)
+    return next((candidate for candidate in (path, _old_copy(path)) if candidate.is_dir()), None)
+
+
 def _swap_into(new: Path, path: Path) -> None:
     """Rename the complete folder ``new`` (a sibling of ``path``) to ``path``; the old ``path`` is renamed away
     first and deleted last."""
-    old = None
+    old = _old_copy(path)
     if path.exists():
-        old = path.with_name(f".{path.name}.old")
         shutil.rmtree(old, ignore_errors=True)
         os.replace(path, old)
     os.replace(new, path)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+    shutil.rmtree(old, ignore_errors=True)  # also one a kill left between the renames
 
 
 def replace_dir(source: str | Path, path: str | Path) -> None:

@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import sys
 from pathlib import Path
 
 from dqpipe.config import load_params
 from dqpipe.errors import DqpipeError
+from dqpipe.learn.checkpoint import latest_checkpoint
 from dqpipe.learn.pace import pace_text
 
 STAGES = ("pretrain", "finetune")
@@ -114,8 +114,8 @@ def run_progress(clone: Path, results_dir: Path, window_s: float = 600.0,
         if not work:
             continue
         total = getattr(params, stage).steps
-        state_file = work[-1] / "run" / "checkpoint" / "state.json"
-        checkpoint = int(json.loads(state_file.read_text())["steps"]) if state_file.exists() else None
+        found = latest_checkpoint(work[-1] / "run" / "checkpoint")
+        checkpoint = int(found[1]["steps"]) if found else None
         event_files = sorted((work[-1] / "run" / "tb").glob("*/events.out.tfevents.*"), key=lambda f: f.stat().st_mtime)
         events = tensorboard_steps(event_files[-1]) if event_files else []
         # SB3 logs every few episodes, so a checkpoint saved (e.g. at a stop) after the last log is further on.

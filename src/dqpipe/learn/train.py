@@ -3,7 +3,8 @@
 Layout of a run folder ``models/<stage>/``:
   - ``final_model.zip``: the weights after the last step;
   - ``best_model.zip``: the best validated checkpoint (criterion below) with ``best.json``;
-  - ``checkpoint/``: ``model.zip``, ``replay_buffer.pkl`` and ``state.json`` of the latest checkpoint;
+  - ``checkpoint/``: ``model.zip``, ``replay_buffer.pkl``, ``rng.pt`` and ``state.json`` of the latest checkpoint,
+    written whole and swapped in (``dqpipe.learn.checkpoint``);
   - ``tb/``: TensorBoard logs.
 Metrics of the run, under ``metrics/<stage>/`` (DVC plots and metrics):
   - ``episodes.csv``: every training episode (step, return, length, final errors, object);
@@ -57,8 +58,15 @@ from dqpipe.config import Params
 from dqpipe.env import ReachEnv
 from dqpipe.errors import DqpipeError, RunStopped
 from dqpipe.evaluate import agent_policy, run_episodes, summarize_reach
-from dqpipe.io import replace_dir, write_json_atomic, write_text_atomic
+from dqpipe.io import (
+    atomic_dir,
+    remove_unfinished_dirs,
+    replace_dir,
+    write_json_atomic,
+    write_text_atomic,
+)
 from dqpipe.learn.agent import make_agent
+from dqpipe.learn.checkpoint import latest_checkpoint
 from dqpipe.learn.compute import describe
 from dqpipe.learn.pace import pace_text
 from dqpipe.learn.snapshots import SnapshotPoses, SnapshotSet, collect_snapshots
@@ -249,15 +257,15 @@ class TrainingRun:
         with contextlib.suppress(OSError):
             self.work_dir.parent.rmdir()  # the last unfinished run of the stage
 
-    def _resumable_state(self) -> dict | None:
-        state_path = self.paths.checkpoint_dir / "state.json"
-        if not state_path.exists():
+    def _resumable_state(self) -> tuple[Path, dict] | None:
+        """(the folder, its state.json) of the checkpoint a resume continues from, or None to start over."""
+        found = latest_checkpoint(self.paths.checkpoint_dir)
+        if found is None:
             return None
-        state = json.loads(state_path.read_text())
-        if state.get("fingerprint") != self.fingerprint:
-            print(f"{self.stage}: the checkpoint in {self.paths.checkpoint_dir} is from other params or code: starting over")
+        if found[1].get("fingerprint") != self.fingerprint:
+            print(f"{self.stage}: the checkpoint in {found[0]} is from other params or code: starting over")
             return None
-        return state
+        return found
 
     def prepare(self) -> int:
         """Build the envs and the agent, then restore the checkpoint (a resume) or the initial weights
@@ -265,7 +273,8 @@ class TrainingRun:
         torch.set_num_threads(self.params.sac.torch_threads)
         sac = self.params.sac
         this_session = describe(sac)  # raises for a precision this machine lacks, before anything is touched
-        state = self._resumable_state()
+        resumable = self._resumable_state()
+        state = resumable[1] if resumable else None
         self.env = env = training_env(self.params, self.object_ids, self.scene_dir, self.objects_manifest)
         self.validation_env = make_env(self.params, self.object_ids, self.scene_dir, self.objects_manifest)
         self.validation_specs = episode_list(
@@ -289,7 +298,7 @@ class TrainingRun:
         done_steps = 0
         if state is not None:
             done_steps = int(state["steps"])
-            checkpoint = self.paths.checkpoint_dir
+            checkpoint = resumable[0]
             self.model.load_training_state(str(checkpoint / "model.zip"))
             self.model.load_replay_buffer(str(checkpoint / "replay_buffer.pkl"))
             if (checkpoint / "rng.pt").exists():
@@ -473,19 +482,20 @@ class TrainingRun:
         ``update_pending`` if SB3 updates after it."""
         self._flush_episodes()
         self.last_checkpoint = step
-        checkpoint = self.paths.checkpoint_dir
-        checkpoint.mkdir(parents=True, exist_ok=True)
-        # The state file is written last: a checkpoint without it is not resumed.
-        (checkpoint / "state.json").unlink(missing_ok=True)
-        self.model.save(str(checkpoint / "model.zip"))
-        self.model.save_replay_buffer(str(checkpoint / "replay_buffer.pkl"))
-        [env_draw] = self.model.get_env().get_attr("episode_draw_state")
-        torch.save({"torch": torch.get_rng_state(), **self.model.rng_state(), "env_draw": env_draw}, checkpoint / "rng.pt")
-        write_json_atomic(checkpoint / "state.json", {
-            "fingerprint": self.fingerprint, "steps": step, "episodes": self.episode_count, "best": self.best,
-            "update_pending": update_pending,
-            "wall_seconds": self._wall_seconds(), "compute": self.compute,
-        })
+        # Written whole beside the last one, then swapped in: a kill at any moment leaves one to resume from
+        # (writing the replay buffer takes seconds; in place, a kill then lost the whole run).
+        remove_unfinished_dirs(self.paths.checkpoint_dir)
+        with atomic_dir(self.paths.checkpoint_dir) as checkpoint:
+            self.model.save(str(checkpoint / "model.zip"))
+            self.model.save_replay_buffer(str(checkpoint / "replay_buffer.pkl"))
+            [env_draw] = self.model.get_env().get_attr("episode_draw_state")
+            torch.save({"torch": torch.get_rng_state(), **self.model.rng_state(), "env_draw": env_draw},
+                       checkpoint / "rng.pt")
+            write_json_atomic(checkpoint / "state.json", {
+                "fingerprint": self.fingerprint, "steps": step, "episodes": self.episode_count, "best": self.best,
+                "update_pending": update_pending,
+                "wall_seconds": self._wall_seconds(), "compute": self.compute,
+            })
 
 
 def make_env(params: Params, object_ids, scene_dir: Path, objects_manifest: Path) -> ReachEnv:
