@@ -409,13 +409,32 @@ def test_verdict_is_written_from_the_numbers(tmp_path):
     text = verdict_markdown("eq9", comparison)
     assert "linear error 0.200 against 0.750 m (DQ better by 0.550 m, beyond the spread over seeds" in text
     assert "grasp success 0.75 against 0.08 (DQ better by 0.67, beyond" in text
-    assert text.endswith("DQ beats Euler beyond the spread over seeds on linear error, angle error, grasp success.")
+    assert text.endswith("DQ beats Euler beyond the spread over seeds on linear error, angle error, grasp success "
+                         "(every seed of one better than every seed of the other); significant at the 5 % level (Welch) "
+                         "on linear error (DQ better), angle error (DQ better), grasp success (DQ better).")
+    # Two seeds a side, as the paper grid's eq9 grasp success (DQ 0.22, 0.12; Euler 0.00, 0.04): ranges apart,
+    # but Welch p = 0.17. The verdict said "DQ beats Euler beyond the spread over seeds" and nothing else.
+    grasps = {"dq-1": 0.22, "dq-2": 0.12, "euler-1": 0.0, "euler-2": 0.04}
+    two = [dataclasses.replace(r, eval={**r.eval, "grasp": {**r.eval["grasp"], "success_rate": grasps[r.name]}})
+           for r in runs if r.name in grasps]
+    grasp = compare_rewards(two)["grasp_success_rate"]
+    assert grasp["beyond_seed_spread"] and grasp["welch_p"] == pytest.approx(0.17, abs=0.005)
+    text = verdict_markdown("eq9", compare_rewards(two))
+    assert "grasp success 0.17 against 0.02 (DQ better by 0.15, beyond the spread over seeds, Welch p = 0.17)" in text
+    assert text.endswith("DQ beats Euler beyond the spread over seeds on linear error, angle error, grasp success "
+                         "(every seed of one better than every seed of the other); significant at the 5 % level (Welch) "
+                         "on linear error (DQ better).")
     # Overlapping seed ranges: better in the mean, but not beyond the spread.
     close = [r if r.name != "dq-3" else dataclasses.replace(r, eval={**r.eval, "reach": {
         **r.eval["reach"], "linear_error_m": {**r.eval["reach"]["linear_error_m"], "mean": 0.65}}}) for r in runs]
     linear = compare_rewards(close)["linear_error_m"]
     assert linear["wins"] and not linear["beyond_seed_spread"]
     assert "within the spread over seeds" in verdict_markdown("eq9", compare_rewards(close))
+    # Nothing significant: the paragraph says so, with the runs it rests on.
+    swapped = {"dq-1": "euler", "dq-3": "euler", "euler-1": "dq", "euler-3": "dq"}
+    mixed = [dataclasses.replace(r, reward=swapped.get(r.name, r.reward)) for r in runs]
+    assert verdict_markdown("eq9", compare_rewards(mixed)).endswith(
+        "no difference is significant at the 5 % level (Welch, n = 3 and 3).")
 
 
 def test_run_table_has_one_row_per_run_from_its_metrics(tmp_path):
@@ -491,3 +510,15 @@ def test_run_table_row_names_a_missing_file_of_the_run_in_one_line(tmp_path):
     (run_dir / "params.yaml").unlink()
     with pytest.raises(AssetError, match=r"params.yaml not found: copy the run's params.yaml beside its metrics/"):
         run_table_row(run_dir)
+
+
+def test_welch_p_of_a_constant_sample_is_quiet():
+    """A seed-constant figure (held-out grasp 0.02 on both Euler seeds) made scipy print a precision-loss
+    warning under every `scripts/paper-table`; the p it gives is right."""
+    import warnings
+
+    from dqpipe.report.statistics import welch_p
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert welch_p([0.02, 0.02], [0.12, 0.08]) == pytest.approx(0.156, abs=0.001)

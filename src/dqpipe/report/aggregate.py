@@ -36,6 +36,7 @@ from dqpipe.report.markdown import _fmt, _table, fmt_interval
 from dqpipe.report.paper import PAPER_GRASP_SOURCE, PAPER_GRASP_SUCCESS, PAPER_TABLE_III
 from dqpipe.report.statistics import (
     AGENT_MEASURES,
+    SIGNIFICANCE_LEVEL,
     aggregate_table_iii,
     compare_rewards,
 )
@@ -83,10 +84,19 @@ def verdict_markdown(label: str, comparison: Mapping) -> str:
     if beyond or behind:
         summary = "; ".join(([f"DQ beats Euler beyond the spread over seeds on {', '.join(beyond)}"] if beyond else [])
                             + ([f"Euler beats DQ beyond it on {', '.join(behind)}"] if behind else []))
+        summary += " (every seed of one better than every seed of the other)"
     elif wins:
         summary = f"DQ is better in the mean on {', '.join(wins)}, but no difference is beyond the spread over seeds"
     else:
         summary = "DQ does not beat Euler on any measure"
+    # Apart ranges are weak evidence with few seeds (two a side: by luck alone, one chance in six that both DQ
+    # seeds beat both Euler seeds), so the paragraph also says which differences Welch's test finds significant.
+    significant = [f"{name} ({'DQ' if comparison[measure]['wins'] else 'Euler'} better)"
+                   for measure, name, _, _ in AGENT_MEASURES
+                   if comparison.get(measure, {}).get("welch_p", math.nan) < SIGNIFICANCE_LEVEL]
+    level = f"{SIGNIFICANCE_LEVEL:.0%}".replace("%", " %")
+    summary += (f"; significant at the {level} level (Welch) on {', '.join(significant)}" if significant
+                else f"; no difference is significant at the {level} level (Welch, n = {n_dq} and {n_euler})")
     if n_dq < 2 or n_euler < 2:
         summary = (f"DQ is better in the mean on {', '.join(wins)}" if wins else "DQ is not better on any measure") + (
             ", with one run on a side: no spread over seeds to judge it against")

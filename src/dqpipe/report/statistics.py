@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -109,6 +110,18 @@ def agent_value(run: RunMetrics, measure: str, split: str = "train") -> float | 
     return ((section.get("reach") or {}).get(measure) or {}).get("mean")
 
 
+SIGNIFICANCE_LEVEL = 0.05
+"""The two-sided level at which a verdict calls a DQ-Euler difference significant (Welch's t-test over seeds)."""
+
+
+def welch_p(a: Sequence[float], b: Sequence[float]) -> float:
+    """Welch's two-sided p of two samples (at least two values each)."""
+    with warnings.catch_warnings():
+        # scipy warns of "precision loss" for a constant sample (e.g. grasp 0.02 on both seeds); its p is right.
+        warnings.filterwarnings("ignore", "Precision loss", RuntimeWarning)
+        return float(stats.ttest_ind(a, b, equal_var=False).pvalue)
+
+
 def compare_rewards(runs: Sequence[RunMetrics], split: str = "train", better: str = "dq", other: str = "euler") -> dict:
     """``better`` against ``other`` on each of :data:`AGENT_MEASURES`, over the runs (seeds) of each reward.
 
@@ -129,7 +142,7 @@ def compare_rewards(runs: Sequence[RunMetrics], split: str = "train", better: st
         wins = difference < 0 if direction == "lower" else difference > 0
         # With one run on a side there is no spread to be beyond.
         beyond = None if len(a) < 2 or len(b) < 2 else not (max(a) >= min(b) and max(b) >= min(a))
-        p = float(stats.ttest_ind(a, b, equal_var=False).pvalue) if len(a) > 1 and len(b) > 1 else math.nan
+        p = welch_p(a, b) if len(a) > 1 and len(b) > 1 else math.nan
         out[measure] = {better: a, other: b, f"{better}_mean": float(np.mean(a)), f"{other}_mean": float(np.mean(b)),
                         "difference": difference, "wins": bool(wins), "beyond_seed_spread": beyond,
                         "welch_p": p}
