@@ -19,6 +19,8 @@ def test_eta_comes_from_the_last_interval_and_never_from_the_warm_up():
     assert pace_text(7.4, 0, 5000, 16500, 256, *LOG) == (
         "7.4 steps/s, the first 256 in the warm-up without updates: ETA after the next validation")
     assert pace_text(0.0, 5000, 10000, 43500, 5000, *LOG) == "0.0 steps/s since the last validation: ETA after the next validation"
+    # SB3 ends a rollout a few steps past the total: the last validation's line said "ETA -0 min".
+    assert pace_text(5.3, 102, 201, 200, 50, *LOG) == "5.3 steps/s since the last validation, ETA 0 min"
 
 
 @given(start=st.integers(0, 100_000), length=st.integers(1, 100_000), learning_starts=st.integers(0, 100_000),

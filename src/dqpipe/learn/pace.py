@@ -19,7 +19,7 @@ def eta_min(step: int, total_steps: int, window_start: int, steps_per_s: float, 
     ``window_start`` up to ``step``); None if that window holds warm-up steps or no pace."""
     if warmup_steps_in(window_start, step, learning_starts) > 0 or steps_per_s <= 0:
         return None
-    return (total_steps - step) / steps_per_s / 60
+    return max(0, total_steps - step) / steps_per_s / 60  # SB3 may end a rollout a few steps past the total
 
 
 def pace_text(steps_per_s: float, window_start: int, step: int, total_steps: int, learning_starts: int,
