@@ -9,9 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from hypothesis import given
+from hypothesis import strategies as st
 from PIL import Image
 
 from dqpipe.errors import AssetError
+from dqpipe.report.figures import error_bar_lengths, interval_error_bar
 from dqpipe.report import (
     FIGURES, PAPER_TABLE_III, aggregate_table_iii, fmt_interval, band_over_seeds, build_report, git_revision,
     load_run, lock_hashes, main, per_object_rows, read_training_curve, rolling_mean, runs_from_exp_show, seed_interval,
@@ -191,6 +194,30 @@ def test_intervals_by_hand():
                            points=5)
     assert band["step"][-1] == 10.0  # the common range only
     assert np.allclose(band["mean"], 2) and np.allclose(band["min"], 1) and np.allclose(band["max"], 3)
+
+
+def test_a_drawn_interval_never_reaches_past_the_values_its_metric_can_take():
+    # Three seeds' angles 0.5 / 1.5 / 3.1 rad: the t-interval's top is 4.29 rad, past the largest rotation (π).
+    s = seed_interval([0.5, 1.5, 3.1])
+    assert s["ci95_high"] > np.pi and s["ci95_low"] < 0
+    below, above = error_bar_lengths(s["mean"], s["ci95_low"], s["ci95_high"], "angle_error_rad")
+    assert (s["mean"] - below, s["mean"] + above) == (pytest.approx(0.0), pytest.approx(np.pi))
+    below, above = error_bar_lengths(0.05, -0.10, 0.20, "success_rate")
+    assert (below, above) == (pytest.approx(0.05), pytest.approx(0.15))
+    assert error_bar_lengths(0.3, 0.1, 9.0, "linear_error_m") == (pytest.approx(0.2), pytest.approx(8.7))
+    # One seed has no interval: no bar, as the table's "no interval" (not a zero-length one).
+    assert interval_error_bar(seed_interval([0.4]), "angle_error_rad") is None
+    assert interval_error_bar(s, "angle_error_rad") == [[pytest.approx(s["mean"])], [pytest.approx(np.pi - s["mean"])]]
+
+
+@given(st.sampled_from(["linear_error_m", "angle_error_rad", "success_rate"]),
+       st.floats(0, 1), st.floats(0, 5), st.floats(0, 5))
+def test_a_drawn_interval_stays_inside_its_interval_and_its_metric_range(metric, mean, below_mean, above_mean):
+    low, high = mean - below_mean, mean + above_mean
+    below, above = error_bar_lengths(mean, low, high, metric)
+    floor, ceiling = {"linear_error_m": (0, np.inf), "angle_error_rad": (0, np.pi), "success_rate": (0, 1)}[metric]
+    assert 0 <= below <= below_mean + 1e-12 and 0 <= above <= above_mean + 1e-12
+    assert floor - 1e-12 <= mean - below and mean + above <= ceiling + 1e-12
 
 
 LINEAR = {"dq": (0.10, 0.20, 0.30), "euler": (0.60, 0.70, 0.95)}

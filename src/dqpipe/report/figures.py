@@ -11,7 +11,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from dqpipe.config import REWARD_COLOURS, REWARD_LABELS
-from dqpipe.report.inputs import ERROR_METRICS, POLICY_LABELS, TRAINING_STAGES, TrainingCurve
+from dqpipe.report.inputs import ERROR_METRICS, METRIC_RANGES, POLICY_LABELS, TRAINING_STAGES, TrainingCurve
 from dqpipe.report.paper import PAPER_GRASP_SUCCESS, PAPER_TABLE_III
 from dqpipe.report.statistics import band_over_seeds, seed_interval, smoothed_curve, wilson_interval
 
@@ -33,6 +33,22 @@ def _save(fig: Figure, path: Path) -> None:
 
 def _reward_colour(reward: str) -> str:
     return REWARD_COLOURS.get(reward, "tab:gray")
+
+
+def error_bar_lengths(mean: float, low: float, high: float, metric: str) -> tuple[float, float]:
+    """Lengths below and above ``mean`` of the interval [low, high] clipped to the values ``metric`` can take
+    (:data:`~dqpipe.report.inputs.METRIC_RANGES`): a t-interval over two or three seeds can reach past them."""
+    floor, ceiling = METRIC_RANGES[metric]
+    return max(mean - max(low, floor), 0.0), max(min(high, ceiling) - mean, 0.0)
+
+
+def interval_error_bar(entry: Mapping, metric: str) -> list[list[float]] | None:
+    """Matplotlib ``yerr`` of a :func:`dqpipe.stats.interval` entry (over seeds or over episodes), clipped to the
+    metric's range; None (no bar) for one value, which has no interval (a zero-length bar would claim certainty)."""
+    if entry["n"] < 2:
+        return None
+    below, above = error_bar_lengths(entry["mean"], entry["ci95_low"], entry["ci95_high"], metric)
+    return [[below], [above]]
 
 
 def plot_training_reward(curves: Mapping[str, Sequence[TrainingCurve]], path: Path, *, window: int,
@@ -70,7 +86,8 @@ def plot_training_reward(curves: Mapping[str, Sequence[TrainingCurve]], path: Pa
 
 
 def plot_table_iii(rows: Mapping[str, Mapping], path: Path) -> None:
-    """Table III as bars: final linear and angle error with 95 % intervals, agent and oracle per reward.
+    """Table III as bars: final linear and angle error with the entries' 95 % intervals (over seeds in the
+    aggregate report, over episodes in one run's; none for a single value), agent and oracle per reward.
 
     ``rows``: ``{reward: {policy: {metric: {mean, ci95_low, ci95_high}}}}`` with the policies of
     :data:`~dqpipe.report.inputs.POLICY_LABELS` (agent, camera check, baselines, oracle); the paper's values
@@ -89,10 +106,9 @@ def plot_table_iii(rows: Mapping[str, Mapping], path: Path) -> None:
                 entry = (rows.get(reward) or {}).get(policy, {}).get(metric)
                 if entry is None:
                     continue
-                mean = entry["mean"]
-                err = [[max(mean - entry["ci95_low"], 0.0)], [max(entry["ci95_high"] - mean, 0.0)]]
-                ax.bar(x[k] - 0.4 + (j + 0.5) * width, mean, width, yerr=err, capsize=2, hatch=hatches.get(policy),
-                       color=_reward_colour(reward), edgecolor="k", alpha=0.85 if policy == "agent" else 0.35,
+                ax.bar(x[k] - 0.4 + (j + 0.5) * width, entry["mean"], width, yerr=interval_error_bar(entry, metric),
+                       capsize=2, hatch=hatches.get(policy), color=_reward_colour(reward), edgecolor="k",
+                       alpha=0.85 if policy == "agent" else 0.35,
                        label=f"ours: {POLICY_LABELS[policy]}")
         paper = [PAPER_TABLE_III.get(r, {}).get(metric, math.nan) for r in rewards]
         ax.scatter(x - 0.4 + (len(policies) + 0.5) * width, paper, marker="D", color="k", zorder=3, label="paper Table III")
@@ -100,7 +116,7 @@ def plot_table_iii(rows: Mapping[str, Mapping], path: Path) -> None:
         ax.set_ylabel(label)
         ax.set_ylim(bottom=0)
         ax.grid(axis="y", alpha=0.3)
-        ax.set_title(f"final {label} (95 % CI)", fontsize=10)
+        ax.set_title(f"final {label} (95 % CI, clipped to its range)", fontsize=10)
         handles, labels = ax.get_legend_handles_labels()
         unique = dict(zip(labels, handles))
         ax.legend(unique.values(), unique.keys(), fontsize=7)
@@ -197,9 +213,9 @@ def plot_grasp_per_object_over_seeds(runs_by_reward: Mapping[str, Sequence], pat
             low, high = wilson_interval(rates[0], found[0][1])
         else:
             entry = seed_interval(rates)
-            low, high = max(0.0, entry["ci95_low"]), min(1.0, entry["ci95_high"])
+            low, high = entry["ci95_low"], entry["ci95_high"]
         mean = float(np.mean(rates))
-        return mean, (max(mean - low, 0.0), max(high - mean, 0.0))
+        return mean, error_bar_lengths(mean, low, high, "success_rate")
 
     rewards = sorted(runs_by_reward)
     labels_per_split = []

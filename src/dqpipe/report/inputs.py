@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -33,6 +34,8 @@ def policy_sections(section: Mapping | None) -> dict[str, Mapping]:
              **(section.get("baselines") or {}), **(section.get("ablation") or {})}
     return {name: found[name] for name in POLICY_LABELS if found.get(name)}
 ERROR_METRICS = (("linear_error_m", "linear error (m)"), ("angle_error_rad", "angle error (rad)"))
+METRIC_RANGES = {"linear_error_m": (0.0, math.inf), "angle_error_rad": (0.0, math.pi), "success_rate": (0.0, 1.0)}
+"""The values each metric can take (a rotation angle is at most π): what an interval is clipped to when drawn."""
 
 
 # ---------------------------------------------------------------------------------------------------------------
