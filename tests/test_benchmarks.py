@@ -32,3 +32,33 @@ def test_bench_training_runs_on_the_scene_and_prints_its_figures(scene_assets):
     assert report["params"]["resolution"] == 32
     assert report["projected_full_run_min"]["total"] > 0
     assert report["machine"]["compute"]["precision"] in ("bf16", "fp32")  # a timing means little without its machine
+
+
+def test_target_switch_finds_the_margins_the_evaluation_records(scene_assets, small_params, tmp_path):
+    """The benchmark places each episode's object again from its row; the evaluation measured the margin in the
+    episode itself (``target_switch_margin_rad``): the two must agree."""
+    from dqpipe.env import ReachEnv
+    from dqpipe.evaluate import do_nothing_policy, run_episodes
+    from dqpipe.tables import write_rows_csv
+    from dqpipe.task import episode_list
+
+    env = ReachEnv(params=small_params, scene_dir=scene_assets.scene_dir, objects_manifest=scene_assets.objects_manifest,
+                   object_ids=scene_assets.object_ids, observation="state")
+    specs = episode_list(3, 6, scene_assets.object_ids, small_params.scene.spawn_center_xy_m,
+                         small_params.scene.spawn_half_extent_m)
+    rows = [{"policy": "agent", "split": "train", **row, "grasp_success": False}
+            for row in run_episodes(env, do_nothing_policy, specs)]
+    env.close()
+    (tmp_path / "run" / "metrics").mkdir(parents=True)
+    write_rows_csv(tmp_path / "run" / "metrics" / "eval_episodes.csv", rows)
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "target_switch.py"), str(tmp_path / "run"), "--near", "10",
+         "--scene-dir", str(scene_assets.scene_dir), "--objects-manifest", str(scene_assets.objects_manifest)],
+        capture_output=True, text=True, timeout=600, cwd=ROOT,
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    report = json.loads(result.stdout)["runs"]["run"]
+    recorded = [r["target_switch_margin_rad"] for r in rows if r["target_switch_margin_rad"] == r["target_switch_margin_rad"]]
+    assert recorded  # a two- or four-fold footprint among the scene's objects
+    assert [e["margin_rad"] for e in report["near_episodes"]] == pytest.approx(recorded, abs=1e-3)
+    assert report["all"]["episodes"] == 6 and report["near"]["episodes"] + report["elsewhere"]["episodes"] == 6

@@ -80,7 +80,11 @@ def test_evaluation_writes_every_documented_key(tiny_model, scene_assets, tmp_pa
     with path.open() as handle:
         table = list(csv.DictReader(handle))
     assert {"policy", "split", "episode_seed", "object_id", "linear_error_m", "angle_error_rad", "euler_error_rad",
+            "angle_error_equivalent_rad", "target_switch_margin_rad", "tcp_x_m", "tcp_qw", "target_z_m", "target_qx",
             "success_20mm", "grasp_success"} <= set(table[0])
+    for section in sections:
+        equivalent = section["reach"]["angle_error_equivalent_rad"]["mean"]
+        assert 0 <= equivalent <= section["reach"]["angle_error_rad"]["mean"] + 1e-9
     # The oracle is the reference: on the same episodes it is at least as close as this tiny agent.
     assert metrics["oracle"]["reach"]["linear_error_m"]["mean"] <= metrics["reach"]["linear_error_m"]["mean"]
     assert len(metrics["blind_pose"]["position_m"]) == 3 and len(metrics["blind_pose"]["quat_xyzw"]) == 4
@@ -146,6 +150,31 @@ def test_grasp_after_a_scripted_reach_succeeds(env):
     row = run_episode(env, oracle_policy, EpisodeSpec("005_tomato_soup_can", (0.05, -0.5), 0.7), grasp=True)
     assert row["linear_error_m"] < 0.005
     assert row["grasp_success"] and row["grasp_fingers_in_contact"] >= 2 and row["grasp_lift_m"] > 0.05
+
+
+def test_a_box_reached_the_other_way_round_is_an_equivalent_grasp(env):
+    """The foam brick (two-fold footprint) reached at its target turned by π about the table normal: the angle
+    to the task's target is about π, to the nearest equivalent grasp about 0, and the final poses are recorded."""
+    from scipy.spatial.transform import Rotation
+
+    assert env.catalogue["061_foam_brick"].symmetry == 2
+
+    def other_way_round(observation, env):
+        turned = (Rotation.from_euler("z", np.pi) * Rotation.from_quat(env.target_quat_xyzw)).as_quat()
+        return env.oracle_action(goal_quat_xyzw=turned)
+
+    row = run_episode(env, other_way_round, EpisodeSpec("061_foam_brick", (0.0, -0.5), 0.3))
+    assert row["angle_error_rad"] > np.pi - 0.1 and row["angle_error_equivalent_rad"] < 0.1
+    assert 0 <= row["target_switch_margin_rad"] <= np.pi / 2
+    tcp = np.array([row[f"tcp_{a}_m"] for a in "xyz"])
+    target = np.array([row[f"target_{a}_m"] for a in "xyz"])
+    assert np.linalg.norm(tcp - target) == pytest.approx(row["linear_error_m"])
+    tcp_quat, target_quat = ([row[f"{p}_q{a}"] for a in "xyzw"] for p in ("tcp", "target"))
+    relative = Rotation.from_quat(tcp_quat).inv() * Rotation.from_quat(target_quat)
+    assert relative.magnitude() == pytest.approx(row["angle_error_rad"], abs=1e-6)
+    # The oracle reaches the task's own target: both angles agree there.
+    row = run_episode(env, oracle_policy, EpisodeSpec("061_foam_brick", (0.0, -0.5), 0.3))
+    assert row["angle_error_equivalent_rad"] == pytest.approx(row["angle_error_rad"], abs=1e-6) and row["angle_error_rad"] < 0.05
 
 
 def test_grasp_of_an_untouched_object_fails(env):

@@ -295,6 +295,34 @@ def test_aggregate_cli_writes_report_json_and_figures(tmp_path, capsys):
     assert "dvc repro evaluate" in capsys.readouterr().err
 
 
+def _add_equivalent_angle(run_dir: Path, value: float) -> None:
+    """Give every section of a run's eval.json the angle to the nearest equivalent grasp (evaluations since
+    2026-12-18 measure it)."""
+    path = run_dir / "metrics" / "eval.json"
+    ev = json.loads(path.read_text())
+    parts = [ev, ev["oracle"], *ev["baselines"].values(), *ev["ablation"].values(), ev["held_out"], ev["held_out"]["oracle"]]
+    for part in parts:
+        part["reach"]["angle_error_equivalent_rad"] = interval(value, 0.05, 4)
+    path.write_text(json.dumps(ev))
+
+
+def test_the_equivalent_angle_is_reported_where_every_run_measured_it(tmp_path):
+    dirs = write_six_runs(tmp_path / "runs")
+    out = tmp_path / "aggregate"
+    row = "| angle error, nearest equivalent grasp (rad) | DQ | — | 0.400 ± 0.000 (n=3) |"
+    for d in dirs[1:]:
+        _add_equivalent_angle(d, 0.4)
+    # One run (dq seed 1) evaluated before it was measured: no row (never a mean over some of the seeds).
+    assert main(["aggregate", "--runs", *map(str, dirs), "--out", str(out)]) == 0
+    assert "nearest equivalent grasp" not in (out / "report.md").read_text()
+    _add_equivalent_angle(dirs[0], 0.4)
+    assert main(["aggregate", "--runs", *map(str, dirs), "--out", str(out)]) == 0
+    text = (out / "report.md").read_text()
+    assert row in text and "| angle error, nearest equivalent grasp (rad) | Euler | — |" in text
+    # The paper's angle rows are unchanged beside it.
+    assert "| angle error (rad) | DQ | 0.80 | 0.700 ± 0.497 (n=3) |" in text
+
+
 def exp_entry(rev, name, reward, seed, linear, error=None):
     metrics = {"metrics/eval.json": {"data": {"reward": reward, "seed": seed, "episodes": 4,
                                               "reach": {"linear_error_m": interval(linear, 0.01, 4),

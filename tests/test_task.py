@@ -1,6 +1,8 @@
+import dataclasses
+
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import assume, given
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -8,11 +10,14 @@ from dqpipe.task import (
     CONTINUOUS,
     ObjectInfo,
     episode_list,
+    equivalent_angle_error,
     grasp_target,
     nearest_equivalent_yaw,
     spawn_quat_xyzw,
+    target_switch_margin,
     tcp_yaw,
     tilt_rad,
+    wrap_angle,
 )
 
 BOX = ObjectInfo("003_cracker_box", None, (0.0, 0.0, 0.0, 1.0), 0.05, 0.1, 0.3, 2)
@@ -64,3 +69,67 @@ def test_tilt_is_measured_from_the_resting_orientation():
     assert tilt_rad(CAN, spawn_quat_xyzw(CAN, 1.2)) == pytest.approx(0.0, abs=1e-9)
     on_side = (Rotation.from_euler("y", np.pi / 2) * Rotation.from_quat(CAN.rest_quat_xyzw)).as_quat()
     assert tilt_rad(CAN, on_side) == pytest.approx(np.pi / 2)
+
+
+def _down(yaw):
+    """A grasp orientation: approach axis down, yaw about the table normal."""
+    return (Rotation.from_euler("z", yaw) * Rotation.from_euler("x", np.pi)).as_quat()
+
+
+def _angle(a, b):
+    return (Rotation.from_quat(a).inv() * Rotation.from_quat(b)).magnitude()
+
+
+ORIENTATIONS = st.tuples(*[st.floats(-1, 1)] * 4).filter(lambda q: np.linalg.norm(q) > 0.1)
+
+
+@given(st.floats(-np.pi, np.pi), ORIENTATIONS, st.sampled_from([1, 2, 4]), st.integers(0, 3))
+def test_the_equivalent_angle_is_the_nearest_of_the_equivalent_targets(yaw, tcp, symmetry, k):
+    target = _down(yaw)
+    tcp = np.array(tcp) / np.linalg.norm(tcp)
+    expected = min(_angle(tcp, _down(yaw + 2 * np.pi * j / symmetry)) for j in range(symmetry))
+    assert equivalent_angle_error(tcp, target, symmetry) == pytest.approx(expected, abs=1e-6)
+    # The same against any of the equivalent targets; at one of them, zero.
+    turned = _down(yaw + 2 * np.pi * k / symmetry)
+    assert equivalent_angle_error(tcp, turned, symmetry) == pytest.approx(expected, abs=1e-6)
+    assert equivalent_angle_error(turned, target, symmetry) == pytest.approx(0.0, abs=1e-6)
+    # A round footprint forgives any yaw: never more than an n-fold one, and only the tilt is left.
+    assert equivalent_angle_error(tcp, target, CONTINUOUS) <= expected + 1e-6
+    tilt = np.arccos(np.clip(-Rotation.from_quat(tcp).apply([0, 0, 1])[2], -1, 1))
+    assert equivalent_angle_error(tcp, target, CONTINUOUS) == pytest.approx(tilt, abs=1e-6)
+
+
+def test_a_box_grasped_the_other_way_round_is_no_error_to_the_equivalent_angle():
+    # The evaluation episodes where the task's target jumped: a box at the switch, grasped turned by π.
+    target, grasped = _down(np.pi / 2), _down(-np.pi / 2 + 0.02)
+    assert _angle(grasped, target) == pytest.approx(np.pi - 0.02)
+    assert equivalent_angle_error(grasped, target, 2) == pytest.approx(0.02)
+    assert equivalent_angle_error(grasped, target, 1) == pytest.approx(np.pi - 0.02)
+
+
+@given(st.floats(-np.pi, np.pi), st.floats(-np.pi, np.pi), st.sampled_from([2, 4]))
+def test_the_switch_margin_is_how_far_the_object_may_turn_before_the_target_jumps(object_yaw, reference, symmetry):
+    def target_yaw(yaw):
+        return tcp_yaw(grasp_target(dataclasses.replace(BOX, symmetry=symmetry), [0.0, -0.5, 0.05],
+                                    spawn_quat_xyzw(BOX, yaw), 0.0, reference_yaw_rad=reference,
+                                    grasp_depth_m=0.03, closing_yaw_offset_rad=np.pi / 2)[1])
+
+    def jumps(turn):
+        """Whether the target, with the object turned by ``turn``, does not simply turn with it."""
+        return abs(wrap_angle(target_yaw(object_yaw + turn) - target_yaw(object_yaw) - turn)) > 1e-6
+
+    margin = target_switch_margin(_down(target_yaw(object_yaw)), symmetry, reference)
+    assert -1e-9 <= margin <= np.pi / symmetry + 1e-9
+    assume(margin > 1e-6)
+    offset = wrap_angle(target_yaw(object_yaw) - reference)
+    # Turned by less than the margin either way, the target turns with the object; past it, on the near side, it
+    # jumps (by 2π/n).
+    assert not jumps(0.99 * margin) and not jumps(-0.99 * margin)
+    for side in ([np.sign(offset)] if abs(offset) > 1e-9 else [-1.0, 1.0]):
+        assert jumps(side * (margin + 0.01))
+
+
+def test_no_switch_margin_where_the_target_never_jumps():
+    assert np.isnan(target_switch_margin(_down(0.3), 1, 0.0))
+    assert np.isnan(target_switch_margin(_down(0.3), CONTINUOUS, 0.0))
+    assert target_switch_margin(_down(np.pi / 2 - 0.01), 2, 0.0) == pytest.approx(0.01)

@@ -8,8 +8,12 @@ draws. A *policy* here is any callable ``policy(observation, env) -> action``.
 Per episode (errors between the TCP and the grasp target at the episode's end, base frame):
 ``linear_error_m`` (Euclidean), ``angle_error_rad`` (geodesic, [0, π]), ``euler_error_rad``
 (the paper's Euler-norm), ``return``, ``length``, the episode's contact and IK-failure counts, success at each distance
-threshold and at ``pose`` (20 mm and the angle threshold together); with ``grasp=True`` also the
-manipulation outcome (``grasp_success`` ...).
+threshold and at ``pose`` (20 mm and the angle threshold together); ``angle_error_equivalent_rad`` (to the
+nearest grasp the object's footprint symmetry makes equivalent: a box grasped the other way round is no error)
+and ``target_switch_margin_rad`` (how far the object's yaw is from one where the task's target jumps to another
+equivalent yaw; NaN where it never does); the final poses ``tcp_*`` and ``target_*`` (metres, quaternion
+x y z w), from which any other error can be computed again; with ``grasp=True`` also the manipulation outcome
+(``grasp_success`` ...).
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ import numpy as np
 from dqpipe.config import SUCCESS_RADIUS_M
 from dqpipe.manipulation import grasp_and_carry_home
 from dqpipe.stats import success_key, summarize, summarize_per_object, summarize_reach  # noqa: F401 (re-exported)
-from dqpipe.task import EpisodeSpec, episode_list
+from dqpipe.task import EpisodeSpec, episode_list, equivalent_angle_error, target_switch_margin
 
 Policy = Callable[[dict, object], np.ndarray]
 
@@ -126,14 +130,27 @@ def run_episode(env, policy: Policy, spec: EpisodeSpec, *, grasp: bool = False,
         "angle_error_rad": info["angle_error_rad"],
         "euler_error_rad": info["euler_error_rad"],
     }
+    unwrapped = env.unwrapped
+    symmetry = unwrapped.catalogue[spec.object_id].symmetry
+    row["angle_error_equivalent_rad"] = equivalent_angle_error(info["tcp_quaternion_xyzw"], info["target_quaternion_xyzw"],
+                                                               symmetry)
+    row["target_switch_margin_rad"] = target_switch_margin(info["target_quaternion_xyzw"], symmetry,
+                                                           unwrapped.task.reference_yaw_rad)
+    row.update(pose_columns("tcp", info["tcp_position"], info["tcp_quaternion_xyzw"]))
+    row.update(pose_columns("target", info["target_position"], info["target_quaternion_xyzw"]))
     for threshold in success_thresholds_m:
         row[success_key(threshold)] = bool(info["linear_error_m"] < threshold)
     row["success_pose"] = bool(info["linear_error_m"] < SUCCESS_RADIUS_M and info["angle_error_rad"] < success_threshold_rad)
     if grasp:
-        unwrapped = env.unwrapped
         outcome = grasp_and_carry_home(unwrapped.robot, unwrapped.world, unwrapped.task.object_body)
         row.update({f"grasp_{key}": value for key, value in outcome.items()})
     return row
+
+
+def pose_columns(prefix: str, position_m, quat_xyzw) -> dict[str, float]:
+    """A pose as episode-table columns: ``{prefix}_x_m`` … ``{prefix}_z_m``, ``{prefix}_qx`` … ``{prefix}_qw``."""
+    return {**{f"{prefix}_{axis}_m": float(v) for axis, v in zip("xyz", position_m)},
+            **{f"{prefix}_q{axis}": float(v) for axis, v in zip("xyzw", quat_xyzw)}}
 
 
 def run_episodes(env, policy: Policy, specs: Sequence[EpisodeSpec], **kwargs) -> list[dict]:

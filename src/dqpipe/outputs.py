@@ -45,6 +45,7 @@ JSON_KEYS = {
         "reach.linear_error_m.mean",
         "reach.angle_error_rad.mean",
         "reach.euler_error_rad.mean",
+        "reach.angle_error_equivalent_rad.mean",
         "reach.success_10mm",
         "reach.success_20mm",
         "reach.success_50mm",
@@ -70,7 +71,9 @@ JSON_KEYS = {
 CSV_COLUMNS = {
     "metrics/pretrain/episodes.csv": ["step", "return", "linear_error_m", "angle_error_rad"],
     "metrics/finetune/episodes.csv": ["step", "return", "linear_error_m", "angle_error_rad"],
-    "metrics/eval_episodes.csv": ["policy", "split", "episode_seed", "object_id", "linear_error_m", "angle_error_rad", "grasp_success"],
+    "metrics/eval_episodes.csv": ["policy", "split", "episode_seed", "object_id", "linear_error_m", "angle_error_rad",
+                                  "angle_error_equivalent_rad", "target_switch_margin_rad", "tcp_x_m", "tcp_qw",
+                                  "target_x_m", "target_qw", "grasp_success"],
 }
 
 

@@ -32,9 +32,16 @@ def rate(flags: Sequence[bool]) -> float:
     return float(np.mean(np.asarray(flags, dtype=np.float64))) if len(flags) else math.nan
 
 
+REACH_MEANS = ("linear_error_m", "angle_error_rad", "euler_error_rad", "return")
+"""The episode-row keys :func:`summarize_reach` gives a mean with an interval."""
+OPTIONAL_REACH_MEANS = ("angle_error_equivalent_rad",)
+"""Those it gives one where the rows have the key (episode tables written before it was measured do not)."""
+
+
 def summarize_reach(rows: Sequence[dict]) -> dict:
     """Means with intervals of the errors and the return; success rates."""
-    summary = {key: interval([r[key] for r in rows]) for key in ("linear_error_m", "angle_error_rad", "euler_error_rad", "return")}
+    keys = REACH_MEANS + tuple(k for k in OPTIONAL_REACH_MEANS if rows and all(k in r for r in rows))
+    summary = {key: interval([r[key] for r in rows]) for key in keys}
     for key in sorted({k for r in rows for k in r if k.startswith("success_")}):
         summary[key] = rate([r[key] for r in rows])
     return summary

@@ -186,6 +186,35 @@ def tcp_yaw(tcp_quat_xyzw) -> float:
     return float(np.arctan2(x_axis[1], x_axis[0]))
 
 
+def equivalent_angle_error(tcp_quat_xyzw, target_quat_xyzw, symmetry: int) -> float:
+    """Rotation angle (radians, [0, π]) from the TCP's orientation to the nearest grasp orientation that the
+    object's footprint symmetry makes equivalent to the target's: the target turned about the table normal (z of
+    the quaternions' frame) by a multiple of 2π/``symmetry``, or by any angle for a round footprint
+    (:data:`CONTINUOUS`: the tilt alone counts). For ``symmetry`` 1 it is the plain angle to the target.
+
+    The task's target is the one of these nearest the TCP's yaw at reset, so it jumps by 2π/n where two are
+    equally near; a grasp of the other one is as good, and this angle does not count it as an error.
+    """
+    # The angle from TCP to Rz(φ)·target is the rotation angle of Rz(φ)·P, P = target·tcp⁻¹ (a conjugate of
+    # tcp⁻¹·Rz(φ)·target); its quaternion's scalar part is cos(φ/2)·w − sin(φ/2)·z.
+    x, y, z, w = (Rotation.from_quat(target_quat_xyzw) * Rotation.from_quat(tcp_quat_xyzw).inv()).as_quat()
+    if symmetry == CONTINUOUS:
+        scalar = np.hypot(w, z)
+    else:
+        half_turns = np.pi * np.arange(symmetry) / symmetry
+        scalar = np.max(np.abs(np.cos(half_turns) * w - np.sin(half_turns) * z))
+    return float(2.0 * np.arccos(np.clip(scalar, 0.0, 1.0)))
+
+
+def target_switch_margin(target_quat_xyzw, symmetry: int, reference_yaw_rad: float) -> float:
+    """How far (radians about the table normal) the object would have to turn for the task's target to jump to
+    another equivalent yaw: 0 where two equivalent yaws are equally near ``reference_yaw_rad`` (the TCP's yaw at
+    reset), π/n at most. NaN where the target never jumps (symmetry 1, or a round footprint)."""
+    if symmetry in (CONTINUOUS, 1):
+        return float("nan")
+    return float(np.pi / symmetry - abs(wrap_angle(tcp_yaw(target_quat_xyzw) - reference_yaw_rad)))
+
+
 class ReachTask:
     """One reach episode at a time: the object, its grasp target, the reward, the step count and the events.
 

@@ -22,6 +22,7 @@ from dqpipe.report.figures import (
     plot_training_reward,
 )
 from dqpipe.report.inputs import (
+    EQUIVALENT_ANGLE,
     ERROR_METRICS,
     POLICY_LABELS,
     TRAINING_STAGES,
@@ -50,6 +51,12 @@ def _table_iii_rows(tab: Mapping, with_paper: bool) -> tuple[list[str], list[lis
     for metric, name in ERROR_METRICS:
         for reward in rewards:
             rows.append([name, REWARD_LABELS[reward], _fmt(PAPER_TABLE_III[reward][metric], 2) if with_paper else ""]
+                        + [fmt_interval(tab[reward].get(p, {}).get(metric)) for p in policies])
+    metric, name = EQUIVALENT_ANGLE
+    # Only where every run of both rewards measured it: the two rewards' rows then stand on the same seeds.
+    if all(metric in tab[reward].get("agent", {}) for reward in rewards):
+        for reward in rewards:
+            rows.append([name, REWARD_LABELS[reward], "—" if with_paper else ""]
                         + [fmt_interval(tab[reward].get(p, {}).get(metric)) for p in policies])
     for reward in rewards:
         paper = PAPER_GRASP_SUCCESS[reward]

@@ -34,7 +34,11 @@ def policy_sections(section: Mapping | None) -> dict[str, Mapping]:
              **(section.get("baselines") or {}), **(section.get("ablation") or {})}
     return {name: found[name] for name in POLICY_LABELS if found.get(name)}
 ERROR_METRICS = (("linear_error_m", "linear error (m)"), ("angle_error_rad", "angle error (rad)"))
-METRIC_RANGES = {"linear_error_m": (0.0, math.inf), "angle_error_rad": (0.0, math.pi), "success_rate": (0.0, 1.0)}
+EQUIVALENT_ANGLE = ("angle_error_equivalent_rad", "angle error, nearest equivalent grasp (rad)")
+"""Not the paper's: the angle to the nearest grasp the object's symmetry makes equivalent (dqpipe.evaluate). A
+report shows it where every run's evaluation measured it (evaluations before 2026-12-18 did not)."""
+METRIC_RANGES = {"linear_error_m": (0.0, math.inf), "angle_error_rad": (0.0, math.pi),
+                 EQUIVALENT_ANGLE[0]: (0.0, math.pi), "success_rate": (0.0, 1.0)}
 """The values each metric can take (a rotation angle is at most π): what an interval is clipped to when drawn."""
 
 

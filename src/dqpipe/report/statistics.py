@@ -11,7 +11,9 @@ from scipy import stats
 
 from dqpipe.errors import DqpipeError
 from dqpipe.stats import interval
-from dqpipe.report.inputs import ERROR_METRICS, POLICY_LABELS, RunMetrics, TRAINING_STAGES, TrainingCurve, policy_sections
+from dqpipe.report.inputs import (
+    EQUIVALENT_ANGLE, ERROR_METRICS, POLICY_LABELS, RunMetrics, TRAINING_STAGES, TrainingCurve, policy_sections,
+)
 
 # ---------------------------------------------------------------------------------------------------------------
 # Statistics.
@@ -83,6 +85,8 @@ def aggregate_table_iii(runs: Sequence[RunMetrics], split: str = "train") -> dic
             if not found:
                 continue
             row[policy] = {m: seed_interval([f["reach"][m]["mean"] for f in found]) for m, _ in ERROR_METRICS}
+            if all(EQUIVALENT_ANGLE[0] in f["reach"] for f in found):
+                row[policy][EQUIVALENT_ANGLE[0]] = seed_interval([f["reach"][EQUIVALENT_ANGLE[0]]["mean"] for f in found])
             grasps = [f["grasp"]["success_rate"] for f in found if "grasp" in f]
             if grasps:
                 row[policy]["grasp_success_rate"] = seed_interval(grasps)
