@@ -16,7 +16,9 @@ The grasp target of an object (documented per object in ``data/ycb/objects.json`
     horizontal axis (the long side of a box, the handle side of a mug...);
   - symmetric objects: a footprint with n-fold symmetry (n = 1, 2 or 4) has n equivalent yaws (2π/n apart; any
     yaw for a round footprint): the target takes the one nearest the TCP's yaw at reset, so the
-    agent is never asked to turn further than the object requires.
+    agent is never asked to turn further than the object requires; it therefore jumps by 2π/n where two
+    are equally near (``target_switch_margin``), and ``equivalent_angle_error`` measures to the nearest
+    of them, which the evaluation reports beside the angle to the target.
 """
 
 from __future__ import annotations
