@@ -63,8 +63,9 @@ def main() -> None:
     result = {"near_rad": args.near, "runs": {}}
     for name, rows in runs.items():
         near = [r for r in rows if r["margin"] < args.near]  # NaN (no jump) is never near
+        elsewhere = [r for r in rows if not r["margin"] < args.near]
         result["runs"][name] = {
-            "all": summary(rows), "near": summary(near), "elsewhere": summary([r for r in rows if r not in near]),
+            "all": summary(rows), "near": summary(near), "elsewhere": summary(elsewhere),
             "near_episodes": [{"object_id": r["object_id"], "margin_rad": round(r["margin"], 4),
                                "angle_error_rad": round(float(r["angle_error_rad"]), 3),
                                "grasp_success": r["grasp_success"] == "True"} for r in near],

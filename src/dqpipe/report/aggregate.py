@@ -22,8 +22,6 @@ from dqpipe.report.figures import (
     plot_training_reward,
 )
 from dqpipe.report.inputs import (
-    EQUIVALENT_ANGLE,
-    ERROR_METRICS,
     POLICY_LABELS,
     TRAINING_STAGES,
     TRAINING_SUMMARIES,
@@ -31,6 +29,7 @@ from dqpipe.report.inputs import (
     missing_file,
     read_run_files,
     read_validation,
+    reported_error_metrics,
     run_compute,
 )
 from dqpipe.report.markdown import _fmt, _table, fmt_interval
@@ -48,15 +47,11 @@ def _table_iii_rows(tab: Mapping, with_paper: bool) -> tuple[list[str], list[lis
     policies = [p for p in POLICY_LABELS if any(p in tab.get(r, {}) for r in tab)]
     rewards = [r for r in ("dq", "euler") if r in tab]
     rows = []
-    for metric, name in ERROR_METRICS:
+    # An optional error only where every run of both rewards measured it: their rows then stand on the same seeds.
+    for metric, name in reported_error_metrics(tab[reward].get("agent", {}) for reward in rewards):
         for reward in rewards:
-            rows.append([name, REWARD_LABELS[reward], _fmt(PAPER_TABLE_III[reward][metric], 2) if with_paper else ""]
-                        + [fmt_interval(tab[reward].get(p, {}).get(metric)) for p in policies])
-    metric, name = EQUIVALENT_ANGLE
-    # Only where every run of both rewards measured it: the two rewards' rows then stand on the same seeds.
-    if all(metric in tab[reward].get("agent", {}) for reward in rewards):
-        for reward in rewards:
-            rows.append([name, REWARD_LABELS[reward], "—" if with_paper else ""]
+            paper = _fmt(PAPER_TABLE_III[reward][metric], 2) if metric in PAPER_TABLE_III[reward] else "—"
+            rows.append([name, REWARD_LABELS[reward], paper if with_paper else ""]
                         + [fmt_interval(tab[reward].get(p, {}).get(metric)) for p in policies])
     for reward in rewards:
         paper = PAPER_GRASP_SUCCESS[reward]

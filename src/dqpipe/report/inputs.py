@@ -6,7 +6,7 @@ import csv
 import dataclasses
 import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +26,14 @@ POLICY_LABELS = {
 """The policies an evaluation section holds, in the order the reports show them."""
 
 
+def reported_error_metrics(summaries: Iterable[Mapping]) -> tuple[tuple[str, str], ...]:
+    """(key, label) of the errors a table shows for ``summaries`` (reach sections, or table rows keyed by
+    metric): :data:`ERROR_METRICS`, then each of :data:`OPTIONAL_ERROR_METRICS` that every one of them holds, so
+    that a figure is never a mean over some of the runs only."""
+    summaries = list(summaries)
+    return ERROR_METRICS + tuple(m for m in OPTIONAL_ERROR_METRICS if summaries and all(m[0] in s for s in summaries))
+
+
 def policy_sections(section: Mapping | None) -> dict[str, Mapping]:
     """The agent's, the baselines' and the camera check's summaries of one eval.json section, by policy."""
     if not section:
@@ -34,11 +42,11 @@ def policy_sections(section: Mapping | None) -> dict[str, Mapping]:
              **(section.get("baselines") or {}), **(section.get("ablation") or {})}
     return {name: found[name] for name in POLICY_LABELS if found.get(name)}
 ERROR_METRICS = (("linear_error_m", "linear error (m)"), ("angle_error_rad", "angle error (rad)"))
-EQUIVALENT_ANGLE = ("angle_error_equivalent_rad", "angle error, nearest equivalent grasp (rad)")
-"""Not the paper's: the angle to the nearest grasp the object's symmetry makes equivalent (dqpipe.evaluate). A
-report shows it where every run's evaluation measured it (evaluations before 2026-12-18 did not)."""
+OPTIONAL_ERROR_METRICS = (("angle_error_equivalent_rad", "angle error, nearest equivalent grasp (rad)"),)
+"""Not the paper's: the angle to the nearest grasp the object's symmetry makes equivalent (dqpipe.evaluate),
+which evaluations before 2026-12-18 did not measure."""
 METRIC_RANGES = {"linear_error_m": (0.0, math.inf), "angle_error_rad": (0.0, math.pi),
-                 EQUIVALENT_ANGLE[0]: (0.0, math.pi), "success_rate": (0.0, 1.0)}
+                 "angle_error_equivalent_rad": (0.0, math.pi), "success_rate": (0.0, 1.0)}
 """The values each metric can take (a rotation angle is at most π): what an interval is clipped to when drawn."""
 
 

@@ -11,7 +11,7 @@ import yaml
 from dqpipe import compute_record
 from dqpipe.config import REWARD_LABELS
 from dqpipe.report.figures import FIGURES
-from dqpipe.report.inputs import EQUIVALENT_ANGLE, ERROR_METRICS, POLICY_LABELS, TRAINING_STAGES, policy_sections
+from dqpipe.report.inputs import POLICY_LABELS, TRAINING_STAGES, policy_sections, reported_error_metrics
 from dqpipe.report.paper import PAPER_GRASP_SOURCE, PAPER_GRASP_SUCCESS, PAPER_TABLE_III
 
 DEFAULT_PARAMS_SECTIONS = ("seed", "reward", "reward_form", "objects", "env", "reward_params", "sac", "pretrain", "finetune", "evaluate")
@@ -49,12 +49,9 @@ def table_iii_markdown(metrics: Mapping) -> str:
     header = ["final error", "paper DQ", "paper Euler"] + [
         f"ours: {POLICY_LABELS[p]}" + (f" ({label})" if p == "agent" else "") for p in policies]
     rows = []
-    for metric, name in ERROR_METRICS:
-        rows.append([name, _fmt(PAPER_TABLE_III["dq"][metric], 2), _fmt(PAPER_TABLE_III["euler"][metric], 2)]
-                    + [fmt_interval(section["reach"][metric]) for section in policies.values()])
-    metric, name = EQUIVALENT_ANGLE
-    if any(metric in section["reach"] for section in policies.values()):
-        rows.append([name, "—", "—"] + [fmt_interval(section["reach"].get(metric)) for section in policies.values()])
+    for metric, name in reported_error_metrics(section["reach"] for section in policies.values()):
+        paper = [_fmt(PAPER_TABLE_III[r][metric], 2) if metric in PAPER_TABLE_III[r] else "—" for r in ("dq", "euler")]
+        rows.append([name, *paper] + [fmt_interval(section["reach"][metric]) for section in policies.values()])
     return _table(header, rows)
 
 
@@ -62,8 +59,7 @@ def reach_markdown(section: Mapping) -> str:
     """Errors and success rates of every policy (agent, camera check, baselines, oracle) in one eval.json section."""
     policies = policy_sections(section)
     rows = []
-    measured = any(EQUIVALENT_ANGLE[0] in s["reach"] for s in policies.values())
-    for metric, name in (*ERROR_METRICS, *([EQUIVALENT_ANGLE] if measured else [])):
+    for metric, name in reported_error_metrics(s["reach"] for s in policies.values()):
         rows.append([name] + [fmt_interval(s["reach"].get(metric)) for s in policies.values()])
     for key in sorted(k for k in section["reach"] if k.startswith("success_")):
         rows.append([key.replace("_", " ")] + [_fmt(s["reach"].get(key, math.nan), 2) for s in policies.values()])

@@ -12,7 +12,7 @@ from scipy import stats
 from dqpipe.errors import DqpipeError
 from dqpipe.stats import interval
 from dqpipe.report.inputs import (
-    EQUIVALENT_ANGLE, ERROR_METRICS, POLICY_LABELS, RunMetrics, TRAINING_STAGES, TrainingCurve, policy_sections,
+    POLICY_LABELS, RunMetrics, TRAINING_STAGES, TrainingCurve, policy_sections, reported_error_metrics,
 )
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -84,9 +84,8 @@ def aggregate_table_iii(runs: Sequence[RunMetrics], split: str = "train") -> dic
             found = [s[policy] for s in sections if policy in s]
             if not found:
                 continue
-            row[policy] = {m: seed_interval([f["reach"][m]["mean"] for f in found]) for m, _ in ERROR_METRICS}
-            if all(EQUIVALENT_ANGLE[0] in f["reach"] for f in found):
-                row[policy][EQUIVALENT_ANGLE[0]] = seed_interval([f["reach"][EQUIVALENT_ANGLE[0]]["mean"] for f in found])
+            row[policy] = {m: seed_interval([f["reach"][m]["mean"] for f in found])
+                           for m, _ in reported_error_metrics(f["reach"] for f in found)}
             grasps = [f["grasp"]["success_rate"] for f in found if "grasp" in f]
             if grasps:
                 row[policy]["grasp_success_rate"] = seed_interval(grasps)
