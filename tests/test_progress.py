@@ -4,6 +4,7 @@ import json
 import shutil
 from pathlib import Path
 
+import pytest
 from torch.utils.tensorboard import SummaryWriter
 
 from dqpipe.progress import main, pace, run_progress
@@ -35,6 +36,12 @@ def test_pace_is_over_the_last_window_of_the_log():
     assert pace(events, window_s=600) == (3.0, 6800)  # the warm-up's fast steps are outside the window
     assert pace(events, window_s=10) == (3.0, 6800)  # a window shorter than the log's spacing: the last two events
     assert pace(events[:1], window_s=600) is None
+    # SB3 logs several scalars per logged step, microseconds apart: one logged step is no pace (a resumed
+    # session's first log read as "0.0 steps/s in the warm-up"), and the scalars of a step are one point.
+    one_log = [(1000.0, 1280), (1000.0001, 1280), (1000.0002, 1280)]
+    assert pace(one_log, window_s=600) is None
+    assert pace([(0.0, 0), (0.0001, 0), *[(t + 100.0, 300) for t, _ in one_log]], window_s=600) == (
+        pytest.approx(300 / 1100.0), 0)
 
 
 def test_progress_reports_step_checkpoint_pace_and_eta_of_each_run(tmp_path, capsys):

@@ -67,13 +67,16 @@ def tensorboard_steps(event_file: Path) -> list[tuple[float, int]]:
 
 def pace(events: list[tuple[float, int]], window_s: float) -> tuple[float, int] | None:
     """(env steps per second over the last ``window_s`` of ``events``, the step the window starts at), or None
-    with fewer than two events."""
-    if len(events) < 2:
+    with fewer than two logged steps. SB3 writes several scalars at each logged step, microseconds apart: they
+    are one point, not a pace (a resumed session's first log once read as 0.0 steps/s)."""
+    if not events:
         return None
     end_time, end_step = events[-1]
-    start_time, start_step = next((t, s) for t, s in events if t >= end_time - window_s)
-    if start_time == end_time:
-        start_time, start_step = events[-2]
+    earlier = [(t, s) for t, s in events if s < end_step]
+    if not earlier:
+        return None
+    # The window's first event, else (a window shorter than the log's spacing) the step logged before the last.
+    start_time, start_step = next(((t, s) for t, s in earlier if t >= end_time - window_s), earlier[-1])
     if end_time <= start_time:
         return None
     return (end_step - start_step) / (end_time - start_time), start_step
