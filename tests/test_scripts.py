@@ -1,5 +1,6 @@
 """The run scripts' list handling (scripts/grid-run), without training: a bad budget fails each run at once."""
 
+import json
 import os
 import shutil
 import subprocess
@@ -114,3 +115,41 @@ def test_scripts_name_the_fix_where_python_cannot_import_dqpipe(tmp_path):
         assert result.returncode == 2 and not result.stdout, script
         assert result.stderr.splitlines() == [
             f"error: {python} cannot import dqpipe: activate the environment you installed it in (README: Install)"]
+
+
+def test_clone_run_continues_only_the_carried_state_of_a_run(tmp_path):
+    """scripts/clone-run with a carried run (results/paper-budget/unfinished/NAME.*, python -m dqpipe.carry): a
+    clone of another state is refused and kept; a new clone whose archive fails its check is removed again, so
+    the next try is a new clone too."""
+    repo = tmp_path / "repo"
+    subprocess.run(["git", "clone", "-q", str(ROOT), str(repo)], check=True)
+    shutil.copytree(ROOT / "scripts", repo / "scripts", dirs_exist_ok=True)  # the scripts under test, as edited
+    pinned = _git(repo, "rev-parse", "HEAD")
+    (repo / "results" / "paper-budget").mkdir(parents=True, exist_ok=True)
+    (repo / "results" / "paper-budget" / "grid-revision").write_text(pinned + "\n")
+    for need in ("data/scene/robot.urdf", "data/ycb/objects.json", "dvc.lock", "data/robotiq/x", "data/ycb/raw/x",
+                 "data/ycb/objects/x"):
+        (repo / need).parent.mkdir(parents=True, exist_ok=True)
+        (repo / need).touch()
+    carry = repo / "results" / "paper-budget" / "unfinished"
+    carry.mkdir()
+    (carry / "dq-x.json").write_text(json.dumps({"sha256": "0" * 64, "commit": pinned, "stage": "pretrain",
+                                                 "state": "dq-x: stopped, pretrain step 800/43500, checkpoint at 800",
+                                                 "packed_at": "2026-12-18T22:16:01+00:00"}))
+    (carry / "dq-x.tar.xz").write_bytes(b"not the archive the manifest names")
+
+    def clone_run():
+        return subprocess.run([str(repo / "scripts" / "clone-run"), "paper", "dq-x", "seed=1"], capture_output=True,
+                              text=True, timeout=120, env={k: v for k, v in os.environ.items() if k != "CLONE_REV"})
+
+    result = clone_run()
+    last = result.stderr.strip().splitlines()[-1]
+    assert result.returncode == 2 and last.startswith("error: ") and last.endswith(
+        "results/paper-budget/unfinished/dq-x.tar.xz does not match its manifest's sha256 (a partial copy?): "
+        "check it out again")
+    assert not (repo / "runs" / "dq-x").exists()
+    subprocess.run(["git", "clone", "-q", str(repo), str(repo / "runs" / "dq-x")], check=True)
+    _git(repo / "runs" / "dq-x", "checkout", "-q", "--detach", pinned)
+    result = clone_run()
+    assert result.returncode == 2 and "are two states of one run: delete runs/dq-x" in result.stderr
+    assert (repo / "runs" / "dq-x" / ".git").exists()
