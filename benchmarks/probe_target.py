@@ -24,6 +24,11 @@ will make it; if far below, the signal is lost in the RL training. Run from the 
     python benchmarks/probe_target.py --model M --rollouts agent --replay-buffer runs/NAME/models/finetune/checkpoint/replay_buffer.pkl
     python benchmarks/probe_target.py --input-center --frames-cache /tmp/probe.npz ...   # pixels centred on 0
 
+``encoder_test_by_target_jump`` splits the held-out yaw error near the target's end by whether the object lies
+within 0.1 rad of a yaw where the task's target jumps by 2π/n (``benchmarks/target_switch.py`` for the agents),
+beside the angle to the nearest equivalent grasp: where those two differ, the head learned a grasp the symmetry
+makes as good, not the task's.
+
 ``encoder_filters`` counts the dead and dormant filters of each conv layer on the held-out frames
 (``dqpipe.learn.dormant``), after training and (``_at_init``) before it. ``--input-center`` gives the first conv
 x / 255 - 0.5 instead of x / 255 (folded into its bias): an experiment here only, the library's encoder is unchanged.
@@ -59,7 +64,7 @@ from dqpipe.learn.policy import (
 from dqpipe.learn.snapshots import SnapshotPoses, collect_snapshots
 from dqpipe.profile import params_with
 from dqpipe.sim.cameras import CAMERA_NAMES
-from dqpipe.task import episode_list
+from dqpipe.task import CONTINUOUS, equivalent_angle_error, episode_list, target_switch_margin, tcp_yaw
 
 
 class CenteredInputConv2d(InputScaledConv2d):
@@ -152,6 +157,29 @@ def summary(estimate: np.ndarray, data: dict[str, np.ndarray], max_steps: int, o
 
 
 DISTANCE_BINS_M = ((0.0, 0.05), (0.05, 0.15), (0.15, np.inf))
+NEAR_JUMP_RAD = 0.1  # benchmarks/target_switch.py's split
+
+
+def by_target_jump(estimate: np.ndarray, data: dict[str, np.ndarray], symmetries: list[int],
+                   reference_yaw_rad: float, max_steps: int) -> dict:
+    """Mean angle error (rad) of ``estimate`` on the last ten frames of each episode, split by whether the
+    object's yaw is within :data:`NEAR_JUMP_RAD` of one where the task's target jumps by 2π/n
+    (``dqpipe.task.target_switch_margin``; objects with one grasp yaw or a round footprint apart), beside the angle
+    to the nearest equivalent grasp (``dqpipe.task.equivalent_angle_error``), which no jump changes."""
+    from scipy.spatial.transform import Rotation
+
+    _, angle = pose_errors(estimate, data["target"].astype(np.float64))
+    target_quats = Rotation.from_matrix(rotation_from_features(data["target"].astype(np.float64))).as_quat()
+    estimate_quats = Rotation.from_matrix(rotation_from_features(estimate)).as_quat()
+    symmetry = np.array([symmetries[i] for i in data["object"]])
+    margin = np.array([target_switch_margin(q, n, reference_yaw_rad) for q, n in zip(target_quats, symmetry)])
+    equivalent = np.array([equivalent_angle_error(e, q, n) for e, q, n in zip(estimate_quats, target_quats, symmetry)])
+    last = np.array([PHASES["last_10_frames"](t, max_steps) for t in data["step"]])
+    groups = {"near_a_jump": last & (margin < NEAR_JUMP_RAD), "far_from_a_jump": last & (margin >= NEAR_JUMP_RAD),
+              "one_grasp_yaw": last & (symmetry == 1), "round_footprint": last & (symmetry == CONTINUOUS)}
+    return {name: {"frames": int(mask.sum()), "angle_error_rad": round(float(np.mean(angle[mask])), 3),
+                   "angle_error_equivalent_rad": round(float(np.mean(equivalent[mask])), 3)}
+            for name, mask in groups.items() if mask.any()}
 
 
 def replay_buffer_frames(path: str, count: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
@@ -283,6 +311,8 @@ def main() -> None:
                      **{f"{split}/{k}": v for split, data in (("train", train), ("test", test)) for k, v in data.items()})
     collect_s = time.perf_counter() - started
     max_steps = env.cfg.max_steps
+    symmetries = [env.catalogue[object_id].symmetry for object_id in ids]
+    reference_yaw_rad = tcp_yaw(env.robot.home_quat_xyzw)
     env.close()
     hidden = [i for i, name in enumerate(CAMERA_NAMES) if name not in args.cameras]
     for data in (train, test):
@@ -347,6 +377,8 @@ def main() -> None:
         "aux_loss_median": {f"updates_{i}_{i + 500}": round(float(np.median(losses[i:i + 500])), 4)
                             for i in range(0, args.updates, 500)},
         "encoder_test": summary(estimate_targets(policy, test), test, max_steps, ids),
+        "encoder_test_by_target_jump": by_target_jump(estimate_targets(policy, test), test, symmetries,
+                                                      reference_yaw_rad, max_steps),
         "encoder_train": summary(estimate_targets(policy, train), train, max_steps, ids)["all_frames"],
         "mean_target_test": summary(blind, test, max_steps, ids),
         "tcp_test": summary(test["tcp"].astype(np.float64), test, max_steps, ids),  # where the tool itself was

@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -62,3 +63,36 @@ def test_target_switch_finds_the_margins_the_evaluation_records(scene_assets, sm
     assert recorded  # a two- or four-fold footprint among the scene's objects
     assert [e["margin_rad"] for e in report["near_episodes"]] == pytest.approx(recorded, abs=1e-3)
     assert report["all"]["episodes"] == 6 and report["near"]["episodes"] + report["elsewhere"]["episodes"] == 6
+
+
+def test_probe_splits_the_estimated_yaw_by_the_target_jump():
+    """benchmarks/probe_target.py's by_target_jump: a box (2-fold) whose target sits 0.05 rad from a jump, estimated
+    turned by π, is wrong by π but right up to the symmetry; one far from a jump, estimated exactly, is right."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import probe_target
+    finally:
+        sys.path.pop(0)
+    from scipy.spatial.transform import Rotation
+
+    from dqpipe.task import CONTINUOUS
+
+    def features(yaw: float, xyz=(0.5, 0.0, 0.1)) -> np.ndarray:
+        # A top-down grasp (x down the table normal's opposite) turned about z: position, two rotation columns.
+        rotation = (Rotation.from_euler("z", yaw) * Rotation.from_euler("y", np.pi)).as_matrix()
+        return np.concatenate([xyz, rotation[:, 0], rotation[:, 1]])
+
+    reference = np.pi  # the TCP's yaw at reset (its +x axis is the features' yaw + π): a 2-fold target jumps at ±π/2
+    near, far = np.pi / 2 - 0.05, 0.3
+    target = np.stack([features(near)] * 2 + [features(far)] * 2 + [features(far)] * 2 + [features(1.0)] * 2)
+    estimate = np.stack([features(near + np.pi)] * 2 + [features(far)] * 2 + [features(far + 0.2)] * 2
+                        + [features(2.0)] * 2)
+    data = {"target": target, "step": np.array([39, 38] * 4), "object": np.array([0, 0, 0, 0, 1, 1, 2, 2])}
+    split = probe_target.by_target_jump(estimate, data, [2, 1, CONTINUOUS], reference, max_steps=40)
+    assert split["near_a_jump"]["frames"] == 2
+    assert split["near_a_jump"]["angle_error_rad"] == pytest.approx(np.pi, abs=1e-3)
+    assert split["near_a_jump"]["angle_error_equivalent_rad"] == pytest.approx(0.0, abs=1e-3)
+    assert split["far_from_a_jump"]["angle_error_rad"] == pytest.approx(0.0, abs=1e-3)
+    assert split["one_grasp_yaw"]["angle_error_equivalent_rad"] == pytest.approx(0.2, abs=1e-3)
+    assert split["round_footprint"]["angle_error_rad"] == pytest.approx(1.0, abs=1e-3)
+    assert split["round_footprint"]["angle_error_equivalent_rad"] == pytest.approx(0.0, abs=1e-3)
