@@ -195,3 +195,18 @@ def test_folder_is_relocatable(converted, tmp_path):
         assert p.getVisualShapeData(body, physicsClientId=cid)[0][4].decode().startswith(str(moved))
     finally:
         p.disconnect(cid)
+
+
+def test_converting_again_gives_the_same_bytes(converted, tmp_path):
+    """Regression: the manifest held each object's conversion time, so converting the same scans twice gave two
+    objects.json files, and DVC re-ran every stage after convert (a grid run carried to a new clone, whose
+    convert ran again, started pre-training over)."""
+    root, manifest = converted
+    again = convert_all(root / "raw", tmp_path / "objects", OBJECT_IDS[:1], PARAMS)
+    assert again["objects"][OBJECT_IDS[0]] == manifest["objects"][OBJECT_IDS[0]]
+    folder = manifest["objects"][OBJECT_IDS[0]]["paths"]["folder"]
+    first, second = root / folder, tmp_path / folder
+    names = sorted(path.relative_to(first) for path in first.rglob("*") if path.is_file())
+    assert names == sorted(path.relative_to(second) for path in second.rglob("*") if path.is_file())
+    for name in names:
+        assert (first / name).read_bytes() == (second / name).read_bytes(), name

@@ -114,7 +114,6 @@ def convert_object(
     """
     if not mass_kg > 0:
         raise AssetError(f"mass of {object_id} must be > 0 kg, got {mass_kg!r}: fix dqpipe/assets/ycb_objects.csv")
-    started = time.perf_counter()
     raw_root, out_root = Path(raw_root), Path(out_root)
     files = scan_files(raw_root, object_id)
     scan = load_scan(files)
@@ -189,7 +188,6 @@ def convert_object(
             "collision": (rel / "collision.obj").as_posix(),
         },
         "notes": notes,
-        "convert_seconds": round(time.perf_counter() - started, 3),
     }
 
 
@@ -208,6 +206,7 @@ def convert_all(raw_root: str | Path, out_root: str | Path, object_ids: Sequence
         scan_files(raw_root, object_id)
     objects = {}
     for object_id in object_ids:
+        started = time.perf_counter()
         objects[object_id] = convert_object(
             raw_root, out_root, object_id, catalogue[object_id].mass_kg,
             decomposition=convert_params.decomposition,
@@ -217,6 +216,9 @@ def convert_all(raw_root: str | Path, out_root: str | Path, object_ids: Sequence
             drop_height_m=convert_params.drop_height_m,
             contact=contact,
         )
+        # In the log, not the manifest: an output must not change when nothing it depends on did (DVC would
+        # re-run every stage after convert, and a carried grid run would start over).
+        print(f"convert: {object_id} in {time.perf_counter() - started:.1f} s", flush=True)
     return {
         "version": MANIFEST_VERSION,
         "params": dataclasses.asdict(convert_params),
