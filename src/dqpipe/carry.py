@@ -49,7 +49,8 @@ from dqpipe.progress import run_progress
 MARKER = ".git/dqpipe-carried"
 # The fetch stage's outputs are byte copies of the asset mirror, which scripts/clone-run copies from the checkout;
 # DVC's cache and tmp are rebuilt (restore commits the finished stages' outputs again). The other asset outputs are
-# carried: convert writes its timings into objects.json, so one converted again would re-run every stage after it.
+# carried: convert before commit 918cf77 (the paper grid's pin among them) wrote its timings into objects.json, so
+# one converted again would re-run every stage after it.
 NOT_CARRIED = ("data/ycb/raw/", "data/robotiq/raw/", ".dvc/cache/", ".dvc/tmp/")
 # A stage's posed scenes (sac.aux_snapshots): drawn again from the run's seed on a resume, the same frames (7-10 min
 # for the paper budget's 6 000 scenes), where carried they would be ~90 MB of the archive.
