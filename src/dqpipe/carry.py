@@ -2,16 +2,18 @@
 
 A grid run (``scripts/clone-run``) lives in its clone, ``runs/NAME/``, which no other checkout sees: a run longer
 than a session is lost where the next session gets a new checkout. ``pack`` writes what the clone holds and its
-commit cannot rebuild (the checkpoints and work folders of its training stages, finished stages' outputs,
-``dvc.lock``, ``params.yaml``, metrics and plots; not ``data/``, which ``clone-run`` copies from the checkout, nor
-DVC's cache) into one xz tar beside the grid's results, with a manifest::
+commit cannot rebuild (the checkpoints and work folders of its training stages, finished stages' outputs, the
+asset stages' among them, ``dvc.lock``, ``params.yaml``, metrics and plots; not the mirror's copies in
+``data/*/raw``, which ``clone-run`` copies from the checkout, DVC's cache, nor the posed scenes) into one xz tar
+beside the grid's results, with a manifest::
 
     results/<budget>-budget/unfinished/NAME.tar.xz   the clone's files under clone/, the run's log under log/
     results/<budget>-budget/unfinished/NAME.json     commit, stage, checkpoint step, compute, sizes, sha256
 
-Commit both. ``scripts/clone-run`` calls ``restore`` before it runs: a new clone gets the carried files (the stage
-then resumes from its checkpoint, byte for byte the files the other machine left), an existing one is used only
-if it is the carried state or descends from it. ``finish`` deletes the carried files once the run has finished.
+Commit both. ``scripts/clone-run`` calls ``restore`` before it runs: a new clone gets the carried files, byte for
+byte the files the other machine left, and its DVC cache the finished stages' outputs, so ``dvc repro`` skips those
+stages and the unfinished one resumes from its checkpoint; an existing clone is used only if it is the carried
+state or descends from it. ``finish`` deletes the carried files once the run has finished.
 
 Which state of a run a clone holds: ``.git/dqpipe-carried`` in the clone records the sha256 of the archive it
 was last packed into or restored from. A clone and an archive of one lineage share it; anything else is two states
