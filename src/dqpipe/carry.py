@@ -93,7 +93,8 @@ def carried_files(clone: Path) -> list[str]:
 
 
 def _dvc(clone: Path, *args: str) -> str:
-    """``dvc ARGS`` in ``clone`` (this environment's DVC), its stdout; a failure is a CarryError with DVC's last line."""
+    """``dvc ARGS`` in ``clone`` (this environment's DVC), its stdout; a failure is a CarryError with DVC's last
+    line."""
     result = subprocess.run([sys.executable, "-m", "dvc", *args], cwd=clone, capture_output=True, text=True)
     if result.returncode != 0:
         last = (result.stderr.strip().splitlines() or ["(no output)"])[-1]
