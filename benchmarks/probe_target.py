@@ -358,11 +358,12 @@ def main() -> None:
     train_s = time.perf_counter() - started
 
     blind = np.tile(train["target"].astype(np.float64).mean(0), (len(test["tcp"]), 1))
+    test_estimate = estimate_targets(policy, test)  # one encoder pass over the held-out frames, for every summary
     extra = {}
     if args.replay_buffer:
         stored = replay_buffer_frames(args.replay_buffer, 3000, rng)
         extra["replay_buffer_by_distance"] = by_distance(estimate_targets(policy, stored), stored)
-        extra["test_by_distance"] = by_distance(estimate_targets(policy, test), test)
+        extra["test_by_distance"] = by_distance(test_estimate, test)
     print(json.dumps({
         "frames": {"train": len(train["tcp"]), "test": len(test["tcp"])},
         "cameras": args.cameras,
@@ -376,9 +377,8 @@ def main() -> None:
         "updates": args.updates,
         "aux_loss_median": {f"updates_{i}_{i + 500}": round(float(np.median(losses[i:i + 500])), 4)
                             for i in range(0, args.updates, 500)},
-        "encoder_test": summary(estimate_targets(policy, test), test, max_steps, ids),
-        "encoder_test_by_target_jump": by_target_jump(estimate_targets(policy, test), test, symmetries,
-                                                      reference_yaw_rad, max_steps),
+        "encoder_test": summary(test_estimate, test, max_steps, ids),
+        "encoder_test_by_target_jump": by_target_jump(test_estimate, test, symmetries, reference_yaw_rad, max_steps),
         "encoder_train": summary(estimate_targets(policy, train), train, max_steps, ids)["all_frames"],
         "mean_target_test": summary(blind, test, max_steps, ids),
         "tcp_test": summary(test["tcp"].astype(np.float64), test, max_steps, ids),  # where the tool itself was

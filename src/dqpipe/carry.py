@@ -45,7 +45,7 @@ import yaml
 from dqpipe.errors import DqpipeError
 from dqpipe.io import write_json_atomic
 from dqpipe.learn.checkpoint import latest_checkpoint
-from dqpipe.progress import run_progress
+from dqpipe.progress import latest_work_dir, run_progress
 
 # In the clone's .git: never a file of the work tree, so never in the archive nor in the run's DVC experiment.
 MARKER = ".git/dqpipe-carried"
@@ -61,6 +61,10 @@ REDRAWN_FILES = ("snapshots.npz",)
 
 class CarryError(DqpipeError):
     """An archive that does not belong to a run, or a run that cannot be packed or restored as asked."""
+
+
+class NothingToCarry(CarryError):
+    """A run that has finished or not started: ``pack`` of every clone skips it, ``pack NAME`` refuses it."""
 
 
 def carry_dir(results_root: Path, budget: str) -> Path:
@@ -175,9 +179,14 @@ def _lock_is_free(lock: Path) -> bool:
 
 def _checkpoint_compute(clone: Path, stage: str) -> dict | None:
     """``compute`` of the latest checkpoint of ``stage`` in ``clone``, if any (what trained it so far)."""
-    work = sorted((clone / "models" / f".{stage}.work").glob("*/"), key=lambda d: d.stat().st_mtime)
-    found = latest_checkpoint(work[-1] / "run" / "checkpoint") if work else None
+    work = latest_work_dir(clone, stage)
+    found = latest_checkpoint(work / "run" / "checkpoint") if work is not None else None
     return found[1].get("compute") if found else None
+
+
+def _marker(clone: Path) -> str | None:
+    """The sha256 of the archive ``clone`` was last packed into or restored from, if any."""
+    return (clone / MARKER).read_text().strip() if (clone / MARKER).exists() else None
 
 
 def pack(clone: Path, out_dir: Path, results_runs: Path, preset: int = 6) -> dict:
@@ -196,14 +205,13 @@ def pack(clone: Path, out_dir: Path, results_runs: Path, preset: int = 6) -> dic
     if progress.state == "running" or not _lock_is_free(lock):
         raise CarryError(f"{name} is running: stop it with scripts/grid-stop, then pack it")
     if progress.state == "finished":
-        raise CarryError(f"{name} has finished ({results_runs / name}): commit that folder, there is nothing to carry")
+        raise NothingToCarry(f"{name} has finished ({results_runs / name}): commit that folder, there is nothing to "
+                             "carry")
     if progress.state == "not started":
-        raise CarryError(f"{name} has no checkpoint or finished stage yet: nothing to carry (delete runs/{name})")
+        raise NothingToCarry(f"{name} has no checkpoint or finished stage yet: nothing to carry (delete runs/{name})")
     archive, manifest_path = out_dir / f"{name}.tar.xz", out_dir / f"{name}.json"
     if manifest_path.exists():
-        earlier = json.loads(manifest_path.read_text())["sha256"]
-        marker = (clone / MARKER).read_text().strip() if (clone / MARKER).exists() else None
-        if marker != earlier:
+        if _marker(clone) != json.loads(manifest_path.read_text())["sha256"]:
             raise CarryError(f"{manifest_path} holds another state of {name} than runs/{name} descends from: "
                              f"delete it (git rm) to carry runs/{name} instead, or delete runs/{name} and restore it")
     files = carried_files(clone)
@@ -252,8 +260,7 @@ def restore(clone: Path, out_dir: Path, fresh: bool) -> dict | None:
     where = f"{out_dir}/{name}.tar.xz"
     carried = f"{manifest.get('state', manifest['stage'])}, packed {manifest['packed_at']}"
     if not fresh:
-        marker = (clone / MARKER).read_text().strip() if (clone / MARKER).exists() else None
-        if marker == manifest["sha256"]:
+        if _marker(clone) == manifest["sha256"]:
             return None
         raise CarryError(f"runs/{name} and {where} ({carried}) are two states of one run: delete runs/{name} to "
                          f"continue from the carried one, or git rm {out_dir}/{name}.* to continue runs/{name}")
@@ -318,9 +325,12 @@ def main(argv: list[str] | None = None) -> int:
             if not clones:
                 raise CarryError(f"no run clones in {args.runs_dir}/: nothing to pack")
             for clone in clones:
-                if not args.names and run_progress(clone, results_runs).state in ("finished", "not started"):
+                try:
+                    manifest = pack(clone, out_dir, results_runs)
+                except NothingToCarry:
+                    if args.names:
+                        raise
                     continue
-                manifest = pack(clone, out_dir, results_runs)
                 print(f"carry: {manifest['state']} -> {out_dir}/{manifest['name']}.tar.xz "
                       f"({manifest['archive_bytes'] / 2**20:.1f} MiB of {manifest['bytes'] / 2**20:.0f}): "
                       f"commit it with git add {out_dir}/{manifest['name']}.*")

@@ -101,6 +101,12 @@ def _head(clone: Path) -> str | None:
     return head if head and not head.startswith("ref:") else None  # clone-run detaches at the pinned commit
 
 
+def latest_work_dir(clone: Path, stage: str) -> Path | None:
+    """The newest work folder of ``stage`` in ``clone`` (``models/.<stage>.work/<fingerprint>/``), or None."""
+    work = sorted((Path(clone) / "models" / f".{stage}.work").glob("*/"), key=lambda d: d.stat().st_mtime)
+    return work[-1] if work else None
+
+
 def run_progress(clone: Path, results_dir: Path, window_s: float = 600.0,
                  running_cwds: set[Path] | None = None) -> RunProgress:
     clone = Path(clone)
@@ -113,13 +119,13 @@ def run_progress(clone: Path, results_dir: Path, window_s: float = 600.0,
     params = load_params(clone / "params.yaml")
     learning_starts = {"pretrain": params.sac.learning_starts, "finetune": params.finetune.warmup_steps}
     for stage in reversed(STAGES):
-        work = sorted((clone / "models" / f".{stage}.work").glob("*/"), key=lambda d: d.stat().st_mtime)
-        if not work:
+        work = latest_work_dir(clone, stage)
+        if work is None:
             continue
         total = getattr(params, stage).steps
-        found = latest_checkpoint(work[-1] / "run" / "checkpoint")
+        found = latest_checkpoint(work / "run" / "checkpoint")
         checkpoint = int(found[1]["steps"]) if found else None
-        event_files = sorted((work[-1] / "run" / "tb").glob("*/events.out.tfevents.*"), key=lambda f: f.stat().st_mtime)
+        event_files = sorted((work / "run" / "tb").glob("*/events.out.tfevents.*"), key=lambda f: f.stat().st_mtime)
         events = tensorboard_steps(event_files[-1]) if event_files else []
         # SB3 logs every few episodes, so a checkpoint saved (e.g. at a stop) after the last log is further on.
         step = max((s for s in (events[-1][1] if events else None, checkpoint) if s is not None), default=None)
