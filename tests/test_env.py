@@ -19,12 +19,12 @@ def make_env(scene_assets, small_params):
 
     def make(**kwargs):
         kwargs.setdefault("reward", "dq")
+        kwargs.setdefault("object_ids", scene_assets.object_ids)
         env = gymnasium.make(
             "dqpipe/ReachUR5e-v0",
             params=small_params,
             scene_dir=scene_assets.scene_dir,
             objects_manifest=scene_assets.objects_manifest,
-            object_ids=scene_assets.object_ids,
             **kwargs,
         )
         envs.append(env)
@@ -186,13 +186,39 @@ def test_a_repeated_object_is_moved_not_reloaded_and_held_again(make_env):
     reused = unwrapped.object_pose()
     fresh = make_env(reach_object="static").unwrapped
     fresh.reset(seed=1, options={"episode": second})
-    np.testing.assert_allclose(reused[0], fresh.object_pose()[0], atol=1e-9)
-    np.testing.assert_allclose(np.abs(reused[1] @ fresh.object_pose()[1]), 1.0, atol=1e-9)
-    np.testing.assert_allclose(unwrapped.target_position, fresh.target_position, atol=1e-9)
+    # Exactly as a fresh load places it (before 2026-12-19 loadURDF's pose differed in the last bits).
+    np.testing.assert_array_equal(reused[0], fresh.object_pose()[0])
+    np.testing.assert_array_equal(reused[1], fresh.object_pose()[1])
+    np.testing.assert_array_equal(unwrapped.target_position, fresh.target_position)
     # Another object replaces it.
     env.reset(seed=2, options={"episode": EpisodeSpec("005_tomato_soup_can", (0.0, -0.5), 0.0)})
     assert unwrapped.task.loaded_object_id == "005_tomato_soup_can"
     assert len(unwrapped.world.body_ids()) == len(fresh.world.body_ids())  # the brick is gone
+
+
+def test_an_episode_replays_bit_for_bit_in_a_fresh_env_from_its_draws_and_actions(make_env):
+    """What a resumed training run relies on: an episode in progress at a checkpoint, drawn again in a new
+    process's env from its draw state and stepped with its actions, reaches the same observations as in the env
+    that ran it after other episodes (of the same object, moved there rather than loaded: pre-training's case)."""
+    env = make_env(object_ids=["061_foam_brick"], privileged=True).unwrapped  # the target, as the aux head learns it
+    actions = np.random.default_rng(5).uniform(-1, 1, (3, 4, 6)).astype(np.float32)
+    episodes = []
+    for episode, episode_actions in enumerate(actions):
+        observations = [env.reset(seed=1 if episode == 0 else None)[0]]
+        draw_state = env.episode_draw_state
+        observations += [env.step(action)[0] for action in episode_actions]
+        np.testing.assert_array_equal(np.array(env.episode_actions), episode_actions)
+        assert not np.shares_memory(env.episode_actions[0], episode_actions)  # copies: a caller may reuse its array
+        episodes.append((draw_state, observations))
+
+    for (draw_state, live), episode_actions in zip(episodes, actions, strict=True):
+        fresh = make_env(object_ids=["061_foam_brick"], privileged=True).unwrapped
+        replayed = [fresh.reset(seed=1, options={"draw_state": draw_state})[0]]
+        replayed += [fresh.step(action)[0] for action in episode_actions]
+        for live_observation, replayed_observation in zip(live, replayed, strict=True):
+            for key in live_observation:
+                np.testing.assert_array_equal(live_observation[key], replayed_observation[key], err_msg=key)
+        fresh.close()
 
 
 def test_random_cartesian_steps_are_small_joint_motions(make_env):

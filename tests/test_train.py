@@ -234,12 +234,28 @@ def test_resumed_run_makes_the_same_next_update_as_the_uninterrupted_one(tiny_pa
         assert torch.equal(live_parameters[key], resumed_parameters[key]), key
 
 
+def _killed_after_checkpoint(training: TrainingRun, at_step: int) -> None:
+    """Run ``training`` until its checkpoint at ``at_step``, then die as a kill right after it would."""
+    checkpoint = training.checkpoint
+
+    def checkpoint_then_die(step, update_pending=False):
+        checkpoint(step, update_pending)
+        if step == at_step:
+            raise KeyboardInterrupt
+
+    training.checkpoint = checkpoint_then_die
+    with pytest.raises(KeyboardInterrupt):
+        training.run()
+    assert training.last_checkpoint == at_step
+
+
 def test_resumed_run_continues_the_training_episodes_and_warmup_actions_of_the_interrupted_one(
         tiny_params, scene_assets, tmp_path, monkeypatch):
     """A run killed right after its checkpoint (mid-episode, inside the random warm-up) and resumed draws the same
-    training episodes and warm-up actions, step for step, as the uninterrupted run: the episode in progress at the
-    checkpoint starts again from its own draws, then the sequence goes on. Before the fix a resume drew the seed's
-    first episodes and actions again, so every session of a long run repeated the first session's episodes."""
+    training episodes and takes the same warm-up actions, step for step, as the uninterrupted run: the episode in
+    progress at the checkpoint is replayed from its draws and actions, then the run goes on. Before 2026-12-18 a
+    resume drew the seed's first episodes and actions again (every session of a long run repeated the first
+    session's episodes); until 2026-12-19 it started the interrupted episode over, losing its first steps."""
     import dqpipe.env
 
     draws, actions = [], []
@@ -268,24 +284,39 @@ def test_resumed_run_continues_the_training_episodes_and_warmup_actions_of_the_i
     assert len(uninterrupted_draws) == 7 and len(uninterrupted_actions) == 48  # 6 episodes and the reset after the last
     draws.clear(), actions.clear()
 
-    killed = training(tmp_path / "resumed")
-    checkpoint = killed.checkpoint
-
-    def checkpoint_then_die(step, update_pending=False):
-        checkpoint(step, update_pending)
-        raise KeyboardInterrupt  # as a kill right after the checkpoint
-
-    killed.checkpoint = checkpoint_then_die
-    with pytest.raises(KeyboardInterrupt):
-        killed.run()
-    assert killed.last_checkpoint == 21 and len(draws) == 3 and len(actions) == 21
+    _killed_after_checkpoint(training(tmp_path / "resumed"), at_step=21)
+    assert len(draws) == 3 and len(actions) == 21
     resumed = training(tmp_path / "resumed")
     summary = resumed.run()
-    assert summary["resumed_from_step"] == 21
-    # Episode 3 again from its start (the kill lost its first five steps), then episodes 4-6, the last cut short
-    # at step 48 by the five steps lost.
-    assert draws == uninterrupted_draws[:3] + uninterrupted_draws[2:6]
-    np.testing.assert_array_equal(np.array(actions), np.array(uninterrupted_actions))  # steps 1-21, then 22-48
+    assert summary["resumed_from_step"] == 21 and summary["steps"] == 48
+    # Episode 3 is drawn again and stepped with its first five actions, then steps 22-48 follow.
+    assert draws == uninterrupted_draws[:3] + uninterrupted_draws[2:7]
+    np.testing.assert_array_equal(np.array(actions), np.array(uninterrupted_actions[:21] + uninterrupted_actions[16:]))
+    episodes = lambda root: (root / "metrics" / "pretrain" / "episodes.csv").read_text()  # noqa: E731
+    assert episodes(tmp_path / "resumed") == episodes(tmp_path / "uninterrupted")
+
+
+@pytest.mark.parametrize("overlap", [False, True])
+def test_a_run_resumed_mid_episode_ends_bit_for_bit_as_the_uninterrupted_one(tiny_params, scene_assets, tmp_path, overlap):
+    """Killed right after a checkpoint taken five steps into an episode, past the warm-up, and resumed: the same
+    episodes, validations and final weights as the run never interrupted (with overlapped updates too)."""
+    params = dataclasses.replace(tiny_params, sac=dataclasses.replace(tiny_params.sac, overlap=overlap),
+                                 pretrain=dataclasses.replace(tiny_params.pretrain, steps=48, eval_every=20))
+
+    def training(root):
+        return TrainingRun(params, "pretrain", RunPaths(root / "models" / "pretrain", root / "metrics" / "pretrain"),
+                           scene_dir=scene_assets.scene_dir, objects_manifest=scene_assets.objects_manifest, progress_bar=False)
+
+    training(tmp_path / "uninterrupted").run()
+    _killed_after_checkpoint(training(tmp_path / "resumed"), at_step=21)  # learning started at step 16
+    assert training(tmp_path / "resumed").run()["resumed_from_step"] == 21
+    for name in ("episodes.csv", "validation.csv"):
+        resumed, uninterrupted = (tmp_path / root / "metrics" / "pretrain" / name for root in ("resumed", "uninterrupted"))
+        assert resumed.read_text() == uninterrupted.read_text(), name
+    weights = [ImageSAC.load(tmp_path / root / "models" / "pretrain" / "final_model.zip", device="cpu").policy.state_dict()
+               for root in ("resumed", "uninterrupted")]
+    for key in weights[1]:
+        assert torch.equal(weights[0][key], weights[1][key]), key
 
 
 def test_finetuning_starts_from_the_pretrained_state_without_a_random_warmup(tiny_params, scene_assets, tmp_path):

@@ -144,6 +144,10 @@ class ReachEnv(gym.Env):
     for an episode given by ``options``. Passed back as ``options={"draw_state": ...}``, it starts the same
     episode again: a resumed training run continues the episode sequence of the run it resumes."""
 
+    episode_actions: list[np.ndarray]
+    """The actions this episode has been stepped with so far (copies, in order): with
+    ``episode_draw_state`` they rebuild the episode's state in a fresh env (a resume continues mid-episode)."""
+
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Start an episode; ``options={"episode": EpisodeSpec}`` fixes the draw (evaluation);
         ``options={"draw_state": state}`` sets ``np_random`` to ``state`` (see ``episode_draw_state``) first."""
@@ -153,6 +157,7 @@ class ReachEnv(gym.Env):
             self.np_random.bit_generator.state = options["draw_state"]
         spec = options.get("episode")
         self.episode_draw_state = None
+        self.episode_actions = []
         if spec is None:
             self.episode_draw_state = self.np_random.bit_generator.state
             spec = sample_episode(self.np_random, self.object_ids, self.scene.spawn_center_xy_m,
@@ -165,6 +170,7 @@ class ReachEnv(gym.Env):
         return self._observation(tcp_position, tcp_quat), self._info(tcp_position, tcp_quat, error)
 
     def step(self, action):
+        self.episode_actions.append(np.array(action))  # a copy: the caller may reuse its array
         goal_position = self.robot.apply_action(action)
         tcp_position, tcp_quat = self.robot.tcp_pose()
         table_contact = self.robot.touches(self.table_id)

@@ -299,5 +299,8 @@ class ReachTask:
                 self.world.remove_body(self.object_body)
             self.object_body = self.world.load_object(info.urdf, position_world, quat_world)
             self.loaded_object_id = spec.object_id
+            # Placed as a moved one is: loadURDF's pose differs from a teleport's in the last bits, and an
+            # episode must not depend on whether its object was already there (a resume replays it in a fresh env).
+            self.world.set_body_pose(self.object_body, position_world, quat_world)
         if self.cfg.reach_object == "static":
             self.world.set_static(self.object_body, True)

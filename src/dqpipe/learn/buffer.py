@@ -234,6 +234,11 @@ class CompactDictReplayBuffer(DictReplayBuffer):
             for key, store in self.observations.items()
         )
 
+    def continues_from(self, obs: dict[str, np.ndarray]) -> bool:
+        """Whether ``obs`` (leading n_envs=1 axis) is the newest transition's next observation, not yet followed
+        by another: the collection loop resumes from it without cutting the episode."""
+        return self._next_pending and self._slot_equals(self.pos, obs)
+
     def _advance(self, slot: int) -> int:
         """Index after ``slot``; marks the ring full once its last slot has been written."""
         if slot == self.buffer_size - 1:

@@ -19,11 +19,11 @@ Best checkpoint criterion: the highest validation ``success_pose`` rate (final e
 < ``evaluate.success_threshold_rad``); ties go to the lower mean final ``linear_error_m``.
 
 Resume: a killed run re-started with the same inputs continues from its last checkpoint, replay
-buffer and random streams included, and says so. The training episodes go on in the interrupted run's
-sequence: the episode in progress at the checkpoint starts again from its own draws (its first steps stay in
-the buffer as a fragment), then the next ones follow as they would have. An unfinished run lives in a work folder of its own, named by a
-fingerprint of everything that shapes the run (params, code, stage, initial weights): ``.<stage>.work/
-<fingerprint>/`` beside the run folder (``models/.pretrain.work/...``), or under ``$DQPIPE_WORK_DIR``
+buffer and random streams included, and says so. It goes on bit for bit as the uninterrupted run: the
+episode in progress at the checkpoint is started again from its own draws and stepped with the actions it
+had taken, which brings the env back to the state it was in. An unfinished run lives in a work folder of
+its own, named by a fingerprint of everything that shapes the run (params, code, stage, initial weights):
+``.<stage>.work/<fingerprint>/`` beside the run folder (``models/.pretrain.work/...``), or under ``$DQPIPE_WORK_DIR``
 (e.g. for ``dvc queue``, whose temporary workspaces are deleted when an experiment fails). Only a finished
 run is moved to the run and metrics folders, each replaced whole. So DVC's checkouts (``dvc exp run``
 checks out ``dvc.lock``'s outputs first, deleting unfinished ones) never touch an unfinished run, a changed
@@ -185,7 +185,7 @@ class _TrainingCallback(BaseCallback):
         # callback, and updates after the rollout. A checkpoint here holds every collected transition, and
         # a resume makes the owed update first, so it continues exactly where the run stopped.
         validating = getattr(self, "validation_due", False)
-        # A stop waits for an episode's end: a resume starts with a fresh episode, as after any checkpoint.
+        # A stop waits for an episode's end, so that a resume has no episode to replay.
         stopping = self.run.stop_signal is not None and getattr(self, "episode_ended", False)
         if not (validating or stopping):
             return
@@ -305,14 +305,11 @@ class TrainingRun:
                 rng = torch.load(checkpoint / "rng.pt")
                 torch.set_rng_state(rng["torch"])
                 self.model.restore_rng_state(rng)
-                # The first reset of the resumed loop starts the episode the checkpoint was taken in again
-                # (its first steps stay in the buffer as a fragment), from the same draws: the training episodes
-                # go on in the sequence of the run resumed instead of starting over from the seed's first.
-                self.model.get_env().set_options({"draw_state": rng["env_draw"]})
+                self._continue_episode(rng["env_draw"], rng["env_actions"])
             self.model.num_timesteps = done_steps
             self.model.pending_updates = sac.gradient_steps if state.get("update_pending") else 0
             self.model._episode_num = self.episode_count = int(state["episodes"])
-            self.best = state.get("best")
+            self.best, self.last_validated = state.get("best"), state.get("last_validated")
             self.wall_seconds_before = float(state.get("wall_seconds", 0.0))
             self.compute = list(state.get("compute", []))
             print(f"{self.stage}: resuming from the checkpoint at step {done_steps} of {self.section.steps}")
@@ -329,6 +326,29 @@ class TrainingRun:
         if sac.aux_snapshots and self.model.policy.aux_head is not None:
             self.model.aux_snapshots = self._collect_snapshots(cached_snapshots)
         return done_steps
+
+    def _continue_episode(self, draw_state: dict, actions: torch.Tensor) -> None:
+        """Bring the training env back to where the checkpoint left it, mid-episode: start the episode in
+        progress again from its draws and step it with the actions it had been stepped with (their transitions
+        are in the restored buffer already), so the resumed loop goes on from that state, bit for bit, as the
+        uninterrupted run did. PyBullet in DIRECT mode repeats an episode exactly from its draws and actions; where
+        it does not (e.g. resumed on another kind of machine), the run says so and goes on from the replayed state
+        (the buffer then keeps the interrupted episode's start as a fragment)."""
+        env = self.model.get_env()
+        env.set_options({"draw_state": draw_state})
+        observation = env.reset()  # takes the seed SB3's first reset would have taken
+        replayed = True
+        for action in actions.numpy():
+            observation, _, dones, _ = env.step(action[None])
+            if dones.any():  # only where the replay diverged: the env has started the next episode
+                replayed = False
+                break
+        self.model._last_obs = observation
+        self.model._last_episode_starts = np.array([len(actions) == 0 or not replayed])
+        if len(actions) and not (replayed and self.model.replay_buffer.continues_from(observation)):
+            print(f"{self.stage}: warning: replaying the episode in progress at the checkpoint ({len(actions)} steps) "
+                  "did not reach the state it had reached: the resumed run goes on from the replayed one, no longer "
+                  "bit for bit the uninterrupted run", flush=True)
 
     @property
     def snapshot_cache(self) -> Path:
@@ -488,12 +508,14 @@ class TrainingRun:
         with atomic_dir(self.paths.checkpoint_dir) as checkpoint:
             self.model.save(str(checkpoint / "model.zip"))
             self.model.save_replay_buffer(str(checkpoint / "replay_buffer.pkl"))
-            [env_draw] = self.model.get_env().get_attr("episode_draw_state")
-            torch.save({"torch": torch.get_rng_state(), **self.model.rng_state(), "env_draw": env_draw},
-                       checkpoint / "rng.pt")
+            env = self.model.get_env()
+            [env_draw], [env_actions] = env.get_attr("episode_draw_state"), env.get_attr("episode_actions")
+            actions = torch.from_numpy(np.stack(env_actions)) if env_actions else torch.zeros((0, *env.action_space.shape))
+            torch.save({"torch": torch.get_rng_state(), **self.model.rng_state(), "env_draw": env_draw,
+                        "env_actions": actions}, checkpoint / "rng.pt")
             write_json_atomic(checkpoint / "state.json", {
                 "fingerprint": self.fingerprint, "steps": step, "episodes": self.episode_count, "best": self.best,
-                "update_pending": update_pending,
+                "update_pending": update_pending, "last_validated": self.last_validated,
                 "wall_seconds": self._wall_seconds(), "compute": self.compute,
             })
 
