@@ -292,7 +292,7 @@ def test_resumed_run_continues_the_training_episodes_and_warmup_actions_of_the_i
     # Episode 3 is drawn again and stepped with its first five actions, then steps 22-48 follow.
     assert draws == uninterrupted_draws[:3] + uninterrupted_draws[2:7]
     np.testing.assert_array_equal(np.array(actions), np.array(uninterrupted_actions[:21] + uninterrupted_actions[16:]))
-    episodes = lambda root: (root / "metrics" / "pretrain" / "episodes.csv").read_text()  # noqa: E731
+    episodes = lambda root: (root / "metrics" / "pretrain" / "episodes.csv").read_bytes()  # noqa: E731
     assert episodes(tmp_path / "resumed") == episodes(tmp_path / "uninterrupted")
 
 
@@ -312,7 +312,7 @@ def test_a_run_resumed_mid_episode_ends_bit_for_bit_as_the_uninterrupted_one(tin
     assert training(tmp_path / "resumed").run()["resumed_from_step"] == 21
     for name in ("episodes.csv", "validation.csv"):
         resumed, uninterrupted = (tmp_path / root / "metrics" / "pretrain" / name for root in ("resumed", "uninterrupted"))
-        assert resumed.read_text() == uninterrupted.read_text(), name
+        assert resumed.read_bytes() == uninterrupted.read_bytes(), name  # bytes: the line ends too
     weights = [ImageSAC.load(tmp_path / root / "models" / "pretrain" / "final_model.zip", device="cpu").policy.state_dict()
                for root in ("resumed", "uninterrupted")]
     for key in weights[1]:

@@ -147,7 +147,8 @@ class _CsvLog:
 
     def append(self, row: dict) -> None:
         with self.path.open("a", newline="") as handle:
-            csv.DictWriter(handle, self.fields, extrasaction="ignore").writerow(row)
+            # "\n" as the header and truncate_after write: a resumed run's file is byte for byte the uninterrupted one's.
+            csv.DictWriter(handle, self.fields, extrasaction="ignore", lineterminator="\n").writerow(row)
 
     def truncate_after(self, step: int) -> None:
         """Drop rows logged after ``step`` (they belong to work lost with a killed run)."""
