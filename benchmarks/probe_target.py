@@ -25,8 +25,8 @@ will make it; if far below, the signal is lost in the RL training. Run from the 
     python benchmarks/probe_target.py --input-center --frames-cache /tmp/probe.npz ...   # pixels centred on 0
 
 ``encoder_test_by_target_jump`` splits the held-out yaw error near the target's end by whether the object lies
-within 0.1 rad of a yaw where the task's target jumps by 2π/n (``benchmarks/target_switch.py`` for the agents),
-beside the angle to the nearest equivalent grasp: where those two differ, the head learned a grasp the symmetry
+within ``dqpipe.task.NEAR_TARGET_JUMP_RAD`` (0.1 rad) of a yaw where the task's target jumps by 2π/n
+(``benchmarks/target_switch.py`` for the agents), beside the angle to the nearest equivalent grasp: where those two differ, the head learned a grasp the symmetry
 makes as good, not the task's.
 
 ``encoder_filters`` counts the dead and dormant filters of each conv layer on the held-out frames
@@ -64,7 +64,14 @@ from dqpipe.learn.policy import (
 from dqpipe.learn.snapshots import SnapshotPoses, collect_snapshots
 from dqpipe.profile import params_with
 from dqpipe.sim.cameras import CAMERA_NAMES
-from dqpipe.task import CONTINUOUS, equivalent_angle_error, episode_list, target_switch_margin, tcp_yaw
+from dqpipe.task import (
+    CONTINUOUS,
+    NEAR_TARGET_JUMP_RAD,
+    equivalent_angle_error,
+    episode_list,
+    target_switch_margin,
+    tcp_yaw,
+)
 
 
 class CenteredInputConv2d(InputScaledConv2d):
@@ -157,13 +164,12 @@ def summary(estimate: np.ndarray, data: dict[str, np.ndarray], max_steps: int, o
 
 
 DISTANCE_BINS_M = ((0.0, 0.05), (0.05, 0.15), (0.15, np.inf))
-NEAR_JUMP_RAD = 0.1  # benchmarks/target_switch.py's split
 
 
 def by_target_jump(estimate: np.ndarray, data: dict[str, np.ndarray], symmetries: list[int],
                    reference_yaw_rad: float, max_steps: int) -> dict:
     """Mean angle error (rad) of ``estimate`` on the last ten frames of each episode, split by whether the
-    object's yaw is within :data:`NEAR_JUMP_RAD` of one where the task's target jumps by 2π/n
+    object's yaw is within :data:`dqpipe.task.NEAR_TARGET_JUMP_RAD` of one where the task's target jumps by 2π/n
     (``dqpipe.task.target_switch_margin``; objects with one grasp yaw or a round footprint apart), beside the angle
     to the nearest equivalent grasp (``dqpipe.task.equivalent_angle_error``), which no jump changes."""
     from scipy.spatial.transform import Rotation
@@ -175,7 +181,8 @@ def by_target_jump(estimate: np.ndarray, data: dict[str, np.ndarray], symmetries
     margin = np.array([target_switch_margin(q, n, reference_yaw_rad) for q, n in zip(target_quats, symmetry)])
     equivalent = np.array([equivalent_angle_error(e, q, n) for e, q, n in zip(estimate_quats, target_quats, symmetry)])
     last = np.array([PHASES["last_10_frames"](t, max_steps) for t in data["step"]])
-    groups = {"near_a_jump": last & (margin < NEAR_JUMP_RAD), "far_from_a_jump": last & (margin >= NEAR_JUMP_RAD),
+    near = margin < NEAR_TARGET_JUMP_RAD  # NaN (no jump) counts as neither
+    groups = {"near_a_jump": last & near, "far_from_a_jump": last & (margin >= NEAR_TARGET_JUMP_RAD),
               "one_grasp_yaw": last & (symmetry == 1), "round_footprint": last & (symmetry == CONTINUOUS)}
     return {name: {"frames": int(mask.sum()), "angle_error_rad": round(float(np.mean(angle[mask])), 3),
                    "angle_error_equivalent_rad": round(float(np.mean(equivalent[mask])), 3)}

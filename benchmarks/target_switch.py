@@ -8,7 +8,7 @@ the object would have to turn for the target to jump) by placing its object in t
 agent's angle error and grasp success by whether the margin is under ``--near``. Evaluations since 2026-12-18
 record the margin themselves (``target_switch_margin_rad``); this finds it for older ones too. Run from the
 repository root after ``dvc repro scene``:
-    python benchmarks/target_switch.py results/paper-budget/runs/*/ [--near 0.1]
+    python benchmarks/target_switch.py results/paper-budget/runs/*/ [--near RAD]
 """
 
 import argparse
@@ -21,7 +21,7 @@ import numpy as np
 
 from dqpipe.config import load_params
 from dqpipe.env import ReachEnv
-from dqpipe.task import EpisodeSpec, target_switch_margin
+from dqpipe.task import NEAR_TARGET_JUMP_RAD, EpisodeSpec, target_switch_margin
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -41,7 +41,7 @@ def summary(rows: list[dict]) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("runs", nargs="+", type=Path, help="run folders holding metrics/eval_episodes.csv")
-    parser.add_argument("--near", type=float, default=0.1, help="margin (rad) under which an episode counts as near the jump")
+    parser.add_argument("--near", type=float, default=NEAR_TARGET_JUMP_RAD, help="margin (rad) under which an episode counts as near the jump")
     parser.add_argument("--scene-dir", type=Path, default=ROOT / "data" / "scene")
     parser.add_argument("--objects-manifest", type=Path, default=ROOT / "data" / "ycb" / "objects.json")
     args = parser.parse_args()

@@ -208,6 +208,10 @@ def equivalent_angle_error(tcp_quat_xyzw, target_quat_xyzw, symmetry: int) -> fl
     return float(2.0 * np.arccos(np.clip(scalar, 0.0, 1.0)))
 
 
+NEAR_TARGET_JUMP_RAD = 0.1
+"""Switch margin (radians) under which the benchmarks count an episode as near a jump of the target."""
+
+
 def target_switch_margin(target_quat_xyzw, symmetry: int, reference_yaw_rad: float) -> float:
     """How far (radians about the table normal) the object would have to turn for the task's target to jump to
     another equivalent yaw: 0 where two equivalent yaws are equally near ``reference_yaw_rad`` (the TCP's yaw at
