@@ -296,24 +296,32 @@ def test_resumed_run_continues_the_training_episodes_and_warmup_actions_of_the_i
     assert episodes(tmp_path / "resumed") == episodes(tmp_path / "uninterrupted")
 
 
-@pytest.mark.parametrize("overlap", [False, True])
-def test_a_run_resumed_mid_episode_ends_bit_for_bit_as_the_uninterrupted_one(tiny_params, scene_assets, tmp_path, overlap):
+@pytest.mark.parametrize("stage, overlap", [("pretrain", False), ("pretrain", True), ("finetune", False)])
+def test_a_run_resumed_mid_episode_ends_bit_for_bit_as_the_uninterrupted_one(tiny_params, scene_assets, tmp_path, stage,
+                                                                            overlap):
     """Killed right after a checkpoint taken five steps into an episode, past the warm-up, and resumed: the same
-    episodes, validations and final weights as the run never interrupted (with overlapped updates too)."""
-    params = dataclasses.replace(tiny_params, sac=dataclasses.replace(tiny_params.sac, overlap=overlap),
-                                 pretrain=dataclasses.replace(tiny_params.pretrain, steps=48, eval_every=20))
+    episodes, validations and final weights as the run never interrupted (with overlapped updates too, and in
+    fine-tuning, which starts from the pre-trained agent and its replay buffer)."""
+    section = dataclasses.replace(getattr(tiny_params, stage), steps=48, eval_every=20)
+    params = dataclasses.replace(tiny_params, sac=dataclasses.replace(tiny_params.sac, overlap=overlap), **{stage: section})
+    inputs = {}
+    if stage == "finetune":
+        _, pretrained = run(tiny_params, "pretrain", tmp_path / "pretrained", scene_assets)
+        init_model, init_replay_buffer = pretrained_inputs(pretrained.run_dir, keep_replay_buffer=True)
+        inputs = {"init_model": init_model, "init_replay_buffer": init_replay_buffer}
 
     def training(root):
-        return TrainingRun(params, "pretrain", RunPaths(root / "models" / "pretrain", root / "metrics" / "pretrain"),
-                           scene_dir=scene_assets.scene_dir, objects_manifest=scene_assets.objects_manifest, progress_bar=False)
+        return TrainingRun(params, stage, RunPaths(root / "models" / stage, root / "metrics" / stage),
+                           scene_dir=scene_assets.scene_dir, objects_manifest=scene_assets.objects_manifest,
+                           progress_bar=False, **inputs)
 
     training(tmp_path / "uninterrupted").run()
-    _killed_after_checkpoint(training(tmp_path / "resumed"), at_step=21)  # learning started at step 16
+    _killed_after_checkpoint(training(tmp_path / "resumed"), at_step=21)  # past the warm-up (16 or 8 steps)
     assert training(tmp_path / "resumed").run()["resumed_from_step"] == 21
     for name in ("episodes.csv", "validation.csv"):
-        resumed, uninterrupted = (tmp_path / root / "metrics" / "pretrain" / name for root in ("resumed", "uninterrupted"))
+        resumed, uninterrupted = (tmp_path / root / "metrics" / stage / name for root in ("resumed", "uninterrupted"))
         assert resumed.read_bytes() == uninterrupted.read_bytes(), name  # bytes: the line ends too
-    weights = [ImageSAC.load(tmp_path / root / "models" / "pretrain" / "final_model.zip", device="cpu").policy.state_dict()
+    weights = [ImageSAC.load(tmp_path / root / "models" / stage / "final_model.zip", device="cpu").policy.state_dict()
                for root in ("resumed", "uninterrupted")]
     for key in weights[1]:
         assert torch.equal(weights[0][key], weights[1][key]), key
