@@ -22,6 +22,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import ConvexHull, cKDTree
 
+from dqpipe.cli import exit_status
 from dqpipe.assets.mesh import decompose, load_scan, scan_files, solid_of
 
 DEFAULT_OBJECTS = ("061_foam_brick", "011_banana", "025_mug")
@@ -111,4 +112,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(exit_status(main))  # bad params or missing assets: one line, exit 2

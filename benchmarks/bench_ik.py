@@ -23,6 +23,7 @@ import airo_models
 import numpy as np
 import pybullet as p
 
+from dqpipe.cli import exit_status
 from dqpipe import kinematics as kin
 
 HOME = np.array([0.0, -np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi / 2, 0.0])
@@ -178,4 +179,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(exit_status(main))  # bad params or missing assets: one line, exit 2

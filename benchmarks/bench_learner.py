@@ -25,6 +25,7 @@ from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.logger import Logger
 
+from dqpipe.cli import exit_status
 from dqpipe.config import load_params
 from dqpipe.learn.agent import make_agent
 from dqpipe.learn.buffer import uint8_to_bf16_bits
@@ -181,4 +182,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(exit_status(main))  # bad params or missing assets: one line, exit 2

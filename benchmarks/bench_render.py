@@ -35,6 +35,7 @@ from pathlib import Path
 import airo_models
 import pybullet as p
 
+from dqpipe.cli import exit_status
 from dqpipe.sim.cameras import CAMERA_NAMES, DEFAULT_FOV_DEG, CameraRig
 from dqpipe.config import load_params
 from dqpipe.assets.robot import write_collision_visual_urdf
@@ -179,4 +180,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(exit_status(main))  # bad params or missing assets: one line, exit 2

@@ -37,6 +37,7 @@ os.dup2(2, 1)
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from dqpipe.cli import exit_status
 from dqpipe.evaluate import agent_policy, run_episodes  # noqa: E402
 from dqpipe.learn.agent import make_agent  # noqa: E402
 from dqpipe.learn.compute import describe  # noqa: E402
@@ -197,4 +198,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(exit_status(main))  # bad params or missing assets: one line, exit 2

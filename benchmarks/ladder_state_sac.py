@@ -27,6 +27,7 @@ import torch  # noqa: E402
 from stable_baselines3 import SAC  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 
+from dqpipe.cli import exit_status
 from dqpipe.config import load_params  # noqa: E402
 from dqpipe.env import ReachEnv  # noqa: E402
 from dqpipe.evaluate import run_episodes, summarize_reach  # noqa: E402
@@ -156,4 +157,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(exit_status(main))  # bad params or missing assets: one line, exit 2

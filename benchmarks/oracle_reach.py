@@ -10,6 +10,7 @@ import json
 
 import numpy as np
 
+from dqpipe.cli import exit_status
 from dqpipe.config import load_params
 from dqpipe.env import ReachEnv
 from dqpipe.evaluate import oracle_policy, run_episodes
@@ -49,4 +50,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(exit_status(main))  # bad params or missing assets: one line, exit 2

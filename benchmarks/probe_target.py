@@ -51,6 +51,7 @@ import pybullet
 import torch as th
 from gymnasium import spaces
 
+from dqpipe.cli import exit_status
 from dqpipe.env import ReachEnv
 from dqpipe.learn.dormant import conv_activity
 from dqpipe.learn.encoder import POOLS, InputScaledConv2d
@@ -395,4 +396,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(exit_status(main))  # bad params or missing assets: one line, exit 2

@@ -22,6 +22,7 @@ import time
 import zipfile
 from pathlib import Path
 
+from dqpipe.cli import exit_status
 from dqpipe.learn.checkpoint import latest_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -103,4 +104,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(exit_status(main))  # bad params or missing assets: one line, exit 2

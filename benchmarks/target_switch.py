@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dqpipe.cli import exit_status
 from dqpipe.config import load_params
 from dqpipe.env import ReachEnv
 from dqpipe.task import NEAR_TARGET_JUMP_RAD, EpisodeSpec, target_switch_margin
@@ -74,4 +75,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(exit_status(main))  # bad params or missing assets: one line, exit 2

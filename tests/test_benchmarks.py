@@ -96,3 +96,15 @@ def test_probe_splits_the_estimated_yaw_by_the_target_jump():
     assert split["one_grasp_yaw"]["angle_error_equivalent_rad"] == pytest.approx(0.2, abs=1e-3)
     assert split["round_footprint"]["angle_error_rad"] == pytest.approx(1.0, abs=1e-3)
     assert split["round_footprint"]["angle_error_equivalent_rad"] == pytest.approx(0.0, abs=1e-3)
+
+
+def test_a_benchmark_given_bad_params_prints_one_line_not_a_traceback():
+    """Benchmarks validate their params like the stages do: one ``error:`` line naming the fix, exit 2."""
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "probe_target.py"), "--set", "objects.train=[025_mug]"],
+        capture_output=True, text=True, cwd=ROOT, timeout=120,
+    )
+    assert result.returncode == 2, result.stderr
+    assert "Traceback" not in result.stderr
+    [line] = [line for line in result.stderr.splitlines() if not line.startswith("pybullet build time")]  # its banner
+    assert line.startswith("error: objects.pretrain=") and "objects.train" in line
