@@ -22,7 +22,7 @@ ENV VIRTUAL_ENV=/opt/venv \
     ROBOTIQ_BASE_URL=$ROBOTIQ_BASE_URL
 
 # torch first, from the chosen build (CPU or CUDA); the lock's torch==2.13.0 then accepts it.
-COPY requirements.lock pyproject.toml README.md ./
+COPY requirements.lock pyproject.toml README.md LICENSE ./
 COPY src ./src
 RUN python -m venv /opt/venv \
     && python -m pip install --upgrade pip==24.3.1 \
