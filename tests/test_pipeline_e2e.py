@@ -1,6 +1,8 @@
-"""End to end: the shortened pipeline (CI profile) through real `dvc repro` in a copy of this checkout."""
+"""End to end: CI's shortened pipeline (.ci/shortened-pipeline: the CI profile through real `dvc exp run`, dq and
+euler) and its experiment sharing between two clones (.ci/exp-sharing), in a copy of this checkout."""
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -11,33 +13,42 @@ import pytest
 from dqpipe.outputs import problems
 
 ROOT = Path(__file__).resolve().parents[1]
+STAGES = ("fetch", "convert", "scene", "pretrain", "finetune", "evaluate", "report")
+
+
+def copy_checkout(destination: Path) -> None:
+    """This checkout's files as they are (tracked and new, not ignored), committed in a repository of their own."""
+    listed = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
+                            capture_output=True, text=True, check=True).stdout
+    for name in filter(None, listed.split("\0")):
+        if (ROOT / name).is_file():
+            (destination / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ROOT / name, destination / name)
+    for command in (["git", "init", "-q"], ["git", "add", "-A"],
+                    ["git", "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "the checkout under test"]):
+        subprocess.run(command, cwd=destination, capture_output=True, check=True)
 
 
 @pytest.mark.slow
-def test_shortened_pipeline_runs_every_stage_and_a_second_repro_does_nothing(asset_mirror, tmp_path):
+def test_shortened_pipeline_runs_every_stage_then_shares_its_experiments_between_two_clones(asset_mirror, tmp_path):
     repo = tmp_path / "repo"
-    files = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
-    for name in filter(None, files.split("\0")):
-        if (ROOT / name).is_file():
-            (repo / name).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(ROOT / name, repo / name)
-    env = {**os.environ, "PYTHONPATH": str(repo / "src"), "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
-    run = lambda *args: subprocess.run(args, cwd=repo, env=env, capture_output=True, text=True, timeout=600)  # noqa: E731
-    for command in (["git", "init", "-q"], ["git", "add", "-A"], ["git", "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "copy"]):
-        assert run(*command).returncode == 0
-    applied = run(sys.executable, "-m", "dqpipe.profile", "ci",
-                  "--set", f"assets.ycb_base_url={(asset_mirror / 'ycb').as_uri()}",
-                  "--set", f"assets.robotiq_base_url={(asset_mirror / 'robotiq').as_uri()}")
-    assert applied.returncode == 0, applied.stderr
-    first = run("dvc", "repro")
-    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
-    for stage in ("fetch", "convert", "scene", "pretrain", "finetune", "evaluate", "report"):
-        assert f"Running stage '{stage}'" in first.stdout
+    copy_checkout(repo)
+    # The copy's own code (not the editable install's), against the mirror wherever it lies.
+    env = {**os.environ, "PYTHONPATH": str(repo / "src"), "DQPIPE_ASSET_MIRROR": str(asset_mirror),
+           "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
+    pipeline = subprocess.run(["bash", ".ci/shortened-pipeline"], cwd=repo, env=env, capture_output=True, text=True,
+                              timeout=900)
+    log = pipeline.stdout + pipeline.stderr
+    assert pipeline.returncode == 0, log[-4000:]
+    dq_run, euler_run = log.split("Ran experiment(s): ci-dq", 1)
+    assert [stage for stage in STAGES if f"Running stage '{stage}'" in dq_run] == list(STAGES)
+    # The baseline changes the reward alone: the asset stages stay cached, the training stages re-run.
+    assert not re.search(r"Running stage '(fetch|convert|scene)'", euler_run)
+    assert "Running stage 'pretrain'" in euler_run and "Ran experiment(s): ci-euler" in euler_run
     assert problems(repo) == []
-    second = run("dvc", "repro")
-    assert second.returncode == 0 and "Running stage" not in second.stdout
-    # Byte-compiling the package (any import under another interpreter does it) is not an input change.
-    assert run(sys.executable, "-m", "compileall", "-q", "src/dqpipe").returncode == 0
-    assert any((repo / "src" / "dqpipe" / "sim").glob("__pycache__/*.pyc"))
-    status = run("dvc", "status")
+    status = subprocess.run(["dvc", "status"], cwd=repo, env=env, capture_output=True, text=True)
     assert status.returncode == 0 and status.stdout.strip() == "Data and pipelines are up to date.", status.stdout
+    sharing = subprocess.run(["bash", ".ci/exp-sharing"], cwd=repo, env=env, capture_output=True, text=True,
+                             timeout=600)
+    assert sharing.returncode == 0, (sharing.stdout + sharing.stderr)[-4000:]
+    assert "the same aggregate report" in sharing.stdout
