@@ -75,3 +75,9 @@ def short_episode_params(small_params):
     """``small_params`` with 4-step episodes and a tiny SAC, for tests that run saved agents in the scene."""
     return dataclasses.replace(small_params, env=dataclasses.replace(small_params.env, max_steps=4),
                                sac=dataclasses.replace(small_params.sac, batch_size=8, buffer_size=100, torch_threads=1))
+
+
+def pytest_collection_modifyitems(items):
+    """The slow tests first (in file order): pytest-xdist then starts them at once on both workers, instead of
+    leaving one worker to finish a long test alone at the end."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

@@ -40,10 +40,16 @@ def test_ci_treats_no_tests_as_failure():
     assert 'if [ "$status" -ne 0 ]' in ci  # any non-zero pytest status, 5 included, fails CI
 
 
-def test_ci_shares_the_shortened_experiments_between_two_clones():
-    """The multi-machine path (dvc exp push / pull through a Git and a DVC remote) runs in CI, for real."""
+def test_ci_runs_the_shortened_pipeline_then_shares_its_experiments_between_two_clones():
+    """CI's test command deselects nothing, so it runs the end-to-end test: the shortened pipeline, then the
+    multi-machine path (dvc exp push / pull through a Git and a DVC remote), for real."""
     ci = (ROOT / ".ci" / "run").read_text()
-    assert ci.index("bash .ci/shortened-pipeline") < ci.index("bash .ci/exp-sharing")
+    [pytest_line] = [line for line in ci.splitlines() if "pytest" in line and not line.lstrip().startswith(("#", "echo"))]
+    pytest_options = pytest_line.split("pytest", 1)[1]
+    assert not re.search(r"\s(-m|-k|--deselect|--ignore)\b", pytest_options), pytest_line
+    assert "export CI=1" in ci  # a missing asset mirror fails the scene tests and the pipeline, never skips them
+    e2e = (ROOT / "tests" / "test_pipeline_e2e.py").read_text()
+    assert e2e.index('"bash", ".ci/shortened-pipeline"') < e2e.index('"bash", ".ci/exp-sharing"')
     sharing = (ROOT / ".ci" / "exp-sharing").read_text()
     for command in ("dvc exp push", "dvc exp pull", "git clone", "python -m dqpipe.report aggregate", "diff "):
         assert command in sharing
