@@ -41,14 +41,17 @@ def test_ci_treats_no_tests_as_failure():
 
 
 def test_ci_runs_the_shortened_pipeline_then_shares_its_experiments_between_two_clones():
-    """CI's test command deselects nothing, so it runs the end-to-end test: the shortened pipeline, then the
-    multi-machine path (dvc exp push / pull through a Git and a DVC remote), for real."""
+    """CI's test command deselects nothing; the end-to-end test's two scripts (the shortened pipeline, then the
+    multi-machine path: dvc exp push / pull through a Git and a DVC remote) run once, for real: in .ci/run after
+    the tests, which tells the end-to-end test so."""
     ci = (ROOT / ".ci" / "run").read_text()
     [pytest_line] = [line for line in ci.splitlines() if "pytest" in line and not line.lstrip().startswith(("#", "echo"))]
     pytest_options = pytest_line.split("pytest", 1)[1]
     assert not re.search(r"\s(-m|-k|--deselect|--ignore)\b", pytest_options), pytest_line
-    assert "export CI=1" in ci  # a missing asset mirror fails the scene tests and the pipeline, never skips them
+    assert "export CI=1 DQPIPE_PIPELINE_AFTER_TESTS=1" in ci  # a missing mirror fails the scene tests, never skips
+    assert ci.index(pytest_line) < ci.index("bash .ci/shortened-pipeline") < ci.index("bash .ci/exp-sharing")
     e2e = (ROOT / "tests" / "test_pipeline_e2e.py").read_text()
+    assert 'os.environ.get("DQPIPE_PIPELINE_AFTER_TESTS")' in e2e
     assert e2e.index('"bash", ".ci/shortened-pipeline"') < e2e.index('"bash", ".ci/exp-sharing"')
     sharing = (ROOT / ".ci" / "exp-sharing").read_text()
     for command in ("dvc exp push", "dvc exp pull", "git clone", "python -m dqpipe.report aggregate", "diff "):

@@ -31,6 +31,8 @@ def copy_checkout(destination: Path) -> None:
 
 @pytest.mark.slow
 def test_shortened_pipeline_runs_every_stage_then_shares_its_experiments_between_two_clones(asset_mirror, tmp_path):
+    if os.environ.get("DQPIPE_PIPELINE_AFTER_TESTS"):
+        pytest.skip("CI runs .ci/shortened-pipeline and .ci/exp-sharing itself, after the tests (.ci/run)")
     repo = tmp_path / "repo"
     copy_checkout(repo)
     # The copy's own code (not the editable install's), against the mirror wherever it lies.
