@@ -104,6 +104,7 @@ def test_oversized_buffer_is_refused_before_any_step(tiny_params, scene_assets, 
 def test_killed_run_resumes_from_its_checkpoint(tiny_params, scene_assets, tmp_path):
     """A real kill (SIGKILL after the first checkpoint), then a re-run continues from it."""
     params = dataclasses.replace(tiny_params, pretrain=dataclasses.replace(tiny_params.pretrain, steps=96, eval_every=24))
+    steps = params.pretrain.steps
     params_file = tmp_path / "params.json"
     params_file.write_text(json.dumps(dataclasses.asdict(params)))
     script = f"""
@@ -133,7 +134,7 @@ TrainingRun(params, "pretrain", RunPaths(Path({str(tmp_path / 'run')!r}), Path({
     shutil.rmtree(tmp_path / "metrics", ignore_errors=True)
     killed_state = json.loads(state.read_text())
     killed_at = killed_state["steps"]
-    assert killed_at < 96 and killed_state["wall_seconds"] > 0
+    assert killed_at < steps and killed_state["wall_seconds"] > 0
     [this_machine] = killed_state["compute"]
     assert this_machine == describe(params.sac)
     # The killed session as if it had run on another kind of machine: the resumed run must say so.
@@ -144,13 +145,13 @@ TrainingRun(params, "pretrain", RunPaths(Path({str(tmp_path / 'run')!r}), Path({
     assert f"resuming from the checkpoint at step {killed_at}" in finished.stdout
     assert "pretrain: warning: resumed on another kind of machine" in finished.stdout
     summary = json.loads((tmp_path / "metrics" / "summary.json").read_text())
-    assert summary["steps"] >= 96 and summary["resumed_from_step"] == killed_at
+    assert summary["steps"] >= steps and summary["resumed_from_step"] == killed_at
     assert summary["compute"]["precision"] == f"{other['precision']} | {this_machine['precision']}"
     assert summary["compute"]["processor"] == f"Other CPU | {this_machine['processor']}"
     # The run's wall time counts the killed session's up to its checkpoint, not only the resumed one's.
     assert summary["wall_seconds"] == pytest.approx(killed_state["wall_seconds"] + summary["wall_seconds_this_session"], abs=0.2)
-    steps = [int(line.split(",")[0]) for line in (tmp_path / "metrics" / "validation.csv").read_text().splitlines()[1:]]
-    assert steps == sorted(set(steps)) and steps[-1] >= 96  # no duplicate validations after the resume
+    validated = [int(line.split(",")[0]) for line in (tmp_path / "metrics" / "validation.csv").read_text().splitlines()[1:]]
+    assert validated == sorted(set(validated)) and validated[-1] >= steps  # no duplicate validations after the resume
     assert (tmp_path / "run" / "checkpoint" / "state.json").exists() and not (tmp_path / ".run.work").exists()
 
 
