@@ -129,3 +129,11 @@ evaluate:
   success_thresholds_m: [0.01, 0.02, 0.05]
   success_threshold_rad: 0.1
   blind_episodes: 200                # the blind baseline's fixed pose is fitted to this many other episodes
+  grasp:                             # the manipulation task after each episode (metres, m/s, seconds simulated)
+    close_seconds: 2.5               # close until each finger touches something or reaches its limit
+    lift_m: 0.10                     # then lift straight up, then carry home along a straight line
+    carry_speed_m_s: 0.2
+    waypoint_m: 0.01                 # IK waypoints of the lift and carry at most this far apart
+    hold_seconds: 1.0                # hold still at home, then judge:
+    min_fingers: 2                   # success: this many fingers on the object, which touches nothing else,
+    min_lift_m: 0.05                 # and is this much higher than it started

@@ -41,7 +41,7 @@ def main() -> None:
                          params.scene.spawn_center_xy_m, params.scene.spawn_half_extent_m)
     result = {}
     for name, policy in (("target", oracle_policy), ("target_turned_by_pi", half_turn_oracle)):
-        rows = run_episodes(env, policy, specs, grasp=True)
+        rows = run_episodes(env, policy, specs, grasp=params.evaluate.grasp)
         for object_id in ids:
             mine = [r for r in rows if r["object_id"] == object_id]
             result.setdefault(object_id, {})[name] = {

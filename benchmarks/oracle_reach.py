@@ -26,7 +26,7 @@ def main() -> None:
     env = ReachEnv(params=params, object_ids=ids)
     specs = episode_list(params.evaluate.episode_seed, args.episodes * len(ids), ids,
                          params.scene.spawn_center_xy_m, params.scene.spawn_half_extent_m)
-    rows = run_episodes(env, oracle_policy, specs, grasp=True)
+    rows = run_episodes(env, oracle_policy, specs, grasp=params.evaluate.grasp)
     per_object = {}
     for object_id in ids:
         mine = [r for r in rows if r["object_id"] == object_id]

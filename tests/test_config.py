@@ -56,6 +56,9 @@ def test_pretrain_objects_are_one_id_or_a_list():
         ("scene.table_size_m", [1.0, 2.0], r"list of 3 values"),
         ("finetune.warmup", "random", r"use one of policy, oracle"),
         ("finetune.warmup_steps", 100, r"finetune.warmup_steps=100 is below sac.batch_size=256 .*raise it"),
+        ("evaluate.grasp.min_fingers", 4, r"evaluate.grasp.min_fingers=4 must be 1, 2 or 3 \(the hand has three fingers\)"),
+        ("evaluate.grasp.lift_m", 0, r"evaluate.grasp.lift_m=0 must be > 0"),
+        ("evaluate.grasp", {"min_fingers": 2}, r"missing parameter evaluate.grasp.close_seconds"),
     ],
 )
 def test_bad_values_are_refused_with_the_fix(path, value, message):
@@ -99,3 +102,14 @@ def test_success_thresholds_must_include_the_success_radius():
     data["evaluate"]["success_thresholds_m"] = [0.01, 0.05]
     with pytest.raises(ConfigError, match=r"must include 0.02 .*add it to the list"):
         params_from_dict(data)
+
+
+def test_a_params_file_from_before_evaluate_grasp_means_the_grasp_it_ran():
+    """Run folders and grid clones written before the grasp was a param still load, and mean the same grasp
+    as the repository's params (so moving it into params.yaml changed no result)."""
+    from dqpipe.config import GRASP_BEFORE_PARAMS
+
+    data = copy.deepcopy(BASE)
+    del data["evaluate"]["grasp"]
+    assert params_from_dict(data).evaluate.grasp == GRASP_BEFORE_PARAMS
+    assert load_params(ROOT / "params.yaml").evaluate.grasp == GRASP_BEFORE_PARAMS

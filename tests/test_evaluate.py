@@ -146,10 +146,16 @@ def env(scene_assets, small_params):
     env.close()
 
 
-def test_grasp_after_a_scripted_reach_succeeds(env):
-    row = run_episode(env, oracle_policy, EpisodeSpec("005_tomato_soup_can", (0.05, -0.5), 0.7), grasp=True)
+def test_grasp_after_a_scripted_reach_succeeds_and_is_judged_by_its_params(env, small_params):
+    spec = EpisodeSpec("005_tomato_soup_can", (0.05, -0.5), 0.7)
+    grasp = small_params.evaluate.grasp
+    row = run_episode(env, oracle_policy, spec, grasp=grasp)
     assert row["linear_error_m"] < 0.005
-    assert row["grasp_success"] and row["grasp_fingers_in_contact"] >= 2 and row["grasp_lift_m"] > 0.05
+    assert row["grasp_success"] and row["grasp_fingers_in_contact"] >= 2 and row["grasp_lift_m"] > grasp.min_lift_m
+    # The same episode judged against 5 cm more lift than it made (it ends at home, ~0.3 m up): a failure.
+    strict = dataclasses.replace(grasp, min_lift_m=row["grasp_lift_m"] + 0.05)
+    again = run_episode(env, oracle_policy, spec, grasp=strict)
+    assert again["grasp_fingers_in_contact"] >= 2 and not again["grasp_success"]
 
 
 def test_a_box_reached_the_other_way_round_is_an_equivalent_grasp(env):
@@ -177,9 +183,10 @@ def test_a_box_reached_the_other_way_round_is_an_equivalent_grasp(env):
     assert row["angle_error_equivalent_rad"] == pytest.approx(row["angle_error_rad"], abs=1e-6) and row["angle_error_rad"] < 0.05
 
 
-def test_grasp_of_an_untouched_object_fails(env):
+def test_grasp_of_an_untouched_object_fails(env, small_params):
     env.reset(seed=0, options={"episode": EpisodeSpec("005_tomato_soup_can", (0.1, -0.6), 0.0)})
-    outcome = grasp_and_carry_home(env.robot, env.world, env.object_body)  # the TCP is still at home, far above the can
+    # The TCP is still at home, far above the can.
+    outcome = grasp_and_carry_home(env.robot, env.world, env.object_body, small_params.evaluate.grasp)
     assert not outcome["success"] and outcome["fingers_in_contact"] == 0 and abs(outcome["lift_m"]) < 0.01
 
 

@@ -209,6 +209,36 @@ class FinetuneParams:
     warmup_steps: int = dataclasses.field(metadata=_check(_positive))
 
 
+def _finger_count(value: int) -> str | None:
+    return None if 1 <= value <= 3 else "must be 1, 2 or 3 (the hand has three fingers)"
+
+
+@dataclasses.dataclass(frozen=True)
+class GraspParams:
+    """The manipulation task after each evaluation episode and its success test (:mod:`dqpipe.manipulation`).
+
+    Lengths in metres, speeds in m/s, times in seconds of simulated time."""
+
+    close_seconds: float = dataclasses.field(metadata=_check(_positive))
+    """Close until each finger touches something or reaches its limit, for at most this long."""
+    lift_m: float = dataclasses.field(metadata=_check(_positive))
+    """Lift the TCP straight up this far, then carry it home along a straight line."""
+    carry_speed_m_s: float = dataclasses.field(metadata=_check(_positive))
+    waypoint_m: float = dataclasses.field(metadata=_check(_positive))
+    """IK waypoints along the lift and the carry at most this far apart (and at most 0.05 rad)."""
+    hold_seconds: float = dataclasses.field(metadata=_check(_non_negative))
+    """Hold still at home before judging."""
+    min_fingers: int = dataclasses.field(metadata=_check(_finger_count))
+    """Success: at least this many fingers touch the object, which touches nothing else ..."""
+    min_lift_m: float = dataclasses.field(metadata=_check(_positive))
+    """... and is at least this much higher than where it started."""
+
+
+GRASP_BEFORE_PARAMS = GraspParams(close_seconds=2.5, lift_m=0.10, carry_speed_m_s=0.2, waypoint_m=0.01, hold_seconds=1.0,
+                                  min_fingers=2, min_lift_m=0.05)
+"""The grasp every run made before ``evaluate.grasp`` was a param: what a params file without it means."""
+
+
 @dataclasses.dataclass(frozen=True)
 class EvaluateParams:
     episodes: int = dataclasses.field(metadata=_check(_positive))
@@ -217,6 +247,7 @@ class EvaluateParams:
     success_threshold_rad: float = dataclasses.field(metadata=_check(_positive))
     blind_episodes: int = dataclasses.field(metadata=_check(_positive))
     """Training-distribution episodes (not the evaluation list) the blind baseline's fixed pose is fitted to."""
+    grasp: GraspParams = GRASP_BEFORE_PARAMS
 
 
 @dataclasses.dataclass(frozen=True)

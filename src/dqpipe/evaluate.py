@@ -12,8 +12,8 @@ threshold and at ``pose`` (20 mm and the angle threshold together); ``angle_erro
 nearest grasp the object's footprint symmetry makes equivalent: a box grasped the other way round is no error)
 and ``target_switch_margin_rad`` (how far the object's yaw is from one where the task's target jumps to another
 equivalent yaw; NaN where it never does); the final poses ``tcp_*`` and ``target_*`` (metres, quaternion
-x y z w), from which any other error can be computed again; with ``grasp=True`` also the manipulation outcome
-(``grasp_success`` ...).
+x y z w), from which any other error can be computed again; given ``grasp`` (``evaluate.grasp``) also the
+manipulation outcome (``grasp_success`` ...).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from dqpipe.config import SUCCESS_RADIUS_M
+from dqpipe.config import SUCCESS_RADIUS_M, GraspParams
 from dqpipe.manipulation import grasp_and_carry_home
 from dqpipe.stats import success_key, summarize, summarize_per_object, summarize_reach  # noqa: F401 (re-exported)
 from dqpipe.task import EpisodeSpec, episode_list, equivalent_angle_error, target_switch_margin
@@ -109,9 +109,9 @@ def agent_policy(model) -> Policy:
     return act
 
 
-def run_episode(env, policy: Policy, spec: EpisodeSpec, *, grasp: bool = False,
+def run_episode(env, policy: Policy, spec: EpisodeSpec, *, grasp: GraspParams | None = None,
                 success_thresholds_m: Sequence[float] = (0.01, 0.02, 0.05), success_threshold_rad: float = 0.1) -> dict:
-    """One deterministic reach episode on ``spec`` (then the manipulation task if ``grasp``)."""
+    """One deterministic reach episode on ``spec`` (then the manipulation task, if ``grasp`` gives its settings)."""
     observation, info = env.reset(seed=spec.reset_seed, options={"episode": spec})
     episode_return, length, terminated, truncated = 0.0, 0, False, False
     while not (terminated or truncated):
@@ -141,8 +141,8 @@ def run_episode(env, policy: Policy, spec: EpisodeSpec, *, grasp: bool = False,
     for threshold in success_thresholds_m:
         row[success_key(threshold)] = bool(info["linear_error_m"] < threshold)
     row["success_pose"] = bool(info["linear_error_m"] < SUCCESS_RADIUS_M and info["angle_error_rad"] < success_threshold_rad)
-    if grasp:
-        outcome = grasp_and_carry_home(unwrapped.robot, unwrapped.world, unwrapped.task.object_body)
+    if grasp is not None:
+        outcome = grasp_and_carry_home(unwrapped.robot, unwrapped.world, unwrapped.task.object_body, grasp)
         row.update({f"grasp_{key}": value for key, value in outcome.items()})
     return row
 
@@ -197,7 +197,7 @@ def evaluate_agent(params, model_path, *, scene_dir, objects_manifest) -> tuple[
                        device="cpu" if params.sac.device == "auto" else params.sac.device)
     privileged = "target" in model.observation_space.spaces
     settings = {
-        "grasp": True,
+        "grasp": params.evaluate.grasp,
         "success_thresholds_m": params.evaluate.success_thresholds_m,
         "success_threshold_rad": params.evaluate.success_threshold_rad,
     }

@@ -9,23 +9,10 @@ object touches nothing else (in particular not the table) and is higher than it 
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-
-@dataclasses.dataclass(frozen=True)
-class GraspSettings:
-    """Lengths in metres, speeds in m/s, times in seconds."""
-
-    lift_m: float = 0.10
-    carry_speed_m_s: float = 0.2
-    waypoint_m: float = 0.01
-    close_seconds: float = 2.5
-    hold_seconds: float = 1.0
-    min_fingers: int = 2
-    min_lift_m: float = 0.05
+from dqpipe.config import GraspParams
 
 
 def _track(robot, world, position, quat_xyzw, physics_steps: int) -> None:
@@ -48,12 +35,13 @@ def _line(start_position, start_quat, end_position, end_quat, waypoint_m: float)
         yield (1 - fraction) * np.asarray(start_position) + fraction * np.asarray(end_position), slerp(fraction).as_quat()
 
 
-def grasp_and_carry_home(robot, world, object_body: int, settings: GraspSettings = GraspSettings()) -> dict:
+def grasp_and_carry_home(robot, world, object_body: int, settings: GraspParams) -> dict:
     """Run the manipulation task from the current state (the end of a reach episode).
 
     ``robot`` is a :class:`dqpipe.sim.robot.Robot` in ``world``; ``object_body`` the object to grasp (held
-    static while reaching, it gets its real mass back first). Returns the outcome: ``success``,
-    ``fingers_in_contact`` (after closing and after the hold), ``lift_m`` (object height gain).
+    static while reaching, it gets its real mass back first); ``settings`` is ``evaluate.grasp``. Returns the
+    outcome: ``success``, ``fingers_in_contact`` (after closing and after the hold), ``lift_m`` (object height
+    gain, m).
     """
     dt = world.time_step_s
     world.set_static(object_body, False)
