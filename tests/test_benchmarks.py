@@ -108,3 +108,29 @@ def test_a_benchmark_given_bad_params_prints_one_line_not_a_traceback():
     assert "Traceback" not in result.stderr
     [line] = [line for line in result.stderr.splitlines() if not line.startswith("pybullet build time")]  # its banner
     assert line.startswith("error: objects.pretrain=") and "objects.train" in line
+
+
+def test_grasp_falls_counts_objects_off_the_table_by_whether_the_hand_had_them(tmp_path):
+    """A run folder's evaluation rows: one lifted, one pushed off the table, one squeezed out after a grip of
+    two fingers, one that sank 1 cm; the run's own ``evaluate.grasp.min_fingers`` (3) decides what a grip is."""
+    run = tmp_path / "dq-s1"
+    (run / "metrics").mkdir(parents=True)
+    columns = ["policy", "object_id", "grasp_success", "grasp_fingers_in_contact_after_close", "grasp_lift_m"]
+    rows = [("oracle", "005_tomato_soup_can", "True", 3, 0.30), ("blind", "061_foam_brick", "False", 0, -41.9),
+            ("agent", "011_banana", "False", 3, -16.3), ("agent", "011_banana", "False", 2, -20.0),
+            ("agent", "061_foam_brick", "False", 1, -0.01)]
+    (run / "metrics" / "eval_episodes.csv").write_text(
+        "\n".join([",".join(columns)] + [",".join(map(str, r)) for r in rows]) + "\n")
+    (run / "params.yaml").write_text("evaluate:\n  grasp:\n    min_fingers: 3\n")
+    result = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "grasp_falls.py"), str(run)],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    counts = report["runs"]["dq-s1"]
+    assert (counts["episodes"], counts["fell_off_table"], counts["gripped_then_fell"], counts["pushed_off"]) == (5, 3, 1, 2)
+    assert counts["by_policy"] == {"agent": 2, "blind": 1} and counts["gripped_then_fell_by_object"] == {"011_banana": 1}
+    assert counts["lowest_lift_m"] == -41.9 and report["total"]["fell_off_table"] == 3
+    missing = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "grasp_falls.py"), str(tmp_path)],
+                             capture_output=True, text=True, timeout=120)
+    assert missing.returncode == 2 and "Traceback" not in missing.stderr
+    assert missing.stderr.strip().splitlines()[-1].startswith("error: ") and "not found" in missing.stderr
