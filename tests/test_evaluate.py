@@ -8,7 +8,7 @@ import pytest
 
 from dqpipe.env import ReachEnv
 from dqpipe.errors import ConfigError
-from dqpipe.evaluate import evaluate_agent, oracle_policy, run_episode
+from dqpipe.evaluate import evaluate_agent, evaluation_episodes, oracle_policy, run_episode
 from dqpipe.learn.agent import make_agent
 from dqpipe.learn.train import RunPaths, TrainingRun
 from dqpipe.manipulation import grasp_and_carry_home
@@ -88,6 +88,30 @@ def test_evaluation_writes_every_documented_key(tiny_model, scene_assets, tmp_pa
     # The oracle is the reference: on the same episodes it is at least as close as this tiny agent.
     assert metrics["oracle"]["reach"]["linear_error_m"]["mean"] <= metrics["reach"]["linear_error_m"]["mean"]
     assert len(metrics["blind_pose"]["position_m"]) == 3 and len(metrics["blind_pose"]["quat_xyzw"]) == 4
+
+
+@pytest.mark.slow
+def test_each_evaluation_episode_is_the_episode_run_alone(tiny_model, scene_assets):
+    """Regression: every policy ran its episode list in one env, and after a grasp PyBullet keeps state across a
+    reset, so an episode that followed a grasp differed from the same episode run alone (return, errors and the
+    grasp's outcome). Full-length episodes on the can, where the oracle grips it: each row must be the episode
+    run in an env of its own."""
+    params, model = tiny_model
+    can = ("005_tomato_soup_can",)
+    params = dataclasses.replace(
+        params, objects=dataclasses.replace(params.objects, pretrain=can, train=can, held_out=()),
+        env=dataclasses.replace(params.env, max_steps=40),
+        evaluate=dataclasses.replace(params.evaluate, episodes=2, blind_episodes=2))
+    _, _, rows = evaluate_agent(params, model, scene_dir=scene_assets.scene_dir, objects_manifest=scene_assets.objects_manifest)
+    oracle_rows = [r for r in rows if r["policy"] == "oracle"]
+    assert oracle_rows[0]["grasp_fingers_in_contact_after_close"] >= 2  # a real grip before the episodes compared
+    for index, spec in enumerate(evaluation_episodes(params, can)[1:], start=1):
+        env = ReachEnv(params=params, object_ids=can, observation="state", scene_dir=scene_assets.scene_dir,
+                       objects_manifest=scene_assets.objects_manifest)
+        alone = run_episode(env, oracle_policy, spec, grasp=params.evaluate.grasp)
+        env.close()
+        for key in ("return", "linear_error_m", "angle_error_rad", "grasp_lift_m", "grasp_success"):
+            assert oracle_rows[index][key] == alone[key], (index, key)
 
 
 def test_best_fixed_pose_is_the_geometric_median_and_orientation_medoid():

@@ -18,6 +18,7 @@ manipulation outcome (``grasp_success`` ...).
 
 from __future__ import annotations
 
+import functools
 import itertools
 import time
 from collections.abc import Callable, Sequence
@@ -154,11 +155,34 @@ def pose_columns(prefix: str, position_m, quat_xyzw) -> dict[str, float]:
 
 
 def run_episodes(env, policy: Policy, specs: Sequence[EpisodeSpec], **kwargs) -> list[dict]:
-    """``run_episode`` for each spec, numbered in order."""
+    """``run_episode`` for each spec in ``env``, numbered in order (reach episodes: these do not depend on the
+    ones before them; for episodes that end in a grasp see :func:`run_episodes_alone`)."""
     rows = []
     for index, spec in enumerate(specs):
         row = {"episode": index, **run_episode(env, policy, spec, **kwargs)}
         rows.append(row)
+    return rows
+
+
+def run_episodes_alone(make_env: Callable[[], object], policies: Policy | Sequence[Policy], specs: Sequence[EpisodeSpec],
+                       **kwargs) -> list[dict]:
+    """``run_episode`` for each spec in an env of its own (``make_env()``, closed after it), numbered in order;
+    ``policies`` is one policy or one per spec.
+
+    A reset puts every joint and the object back exactly, and reach episodes in one env do not depend on the
+    ones before them; but after a grasp PyBullet keeps state that no joint state shows, and the next episode
+    in the same env differs from the same episode in a fresh one (``benchmarks/episode_independence.py``). So
+    the evaluation, whose episodes end in a grasp, runs each in its own env: a row is a function of the policy
+    and the spec alone, whatever ran before it.
+    """
+    policies = list(policies) if isinstance(policies, Sequence) else [policies] * len(specs)
+    rows = []
+    for index, (policy, spec) in enumerate(zip(policies, specs, strict=True)):
+        env = make_env()
+        try:
+            rows.append({"episode": index, **run_episode(env, policy, spec, **kwargs)})
+        finally:
+            env.close()
     return rows
 
 
@@ -224,23 +248,19 @@ def evaluate_agent(params, model_path, *, scene_dir, objects_manifest) -> tuple[
 
     splits = [("train", params.objects.train)] + ([("held_out", params.objects.held_out)] if params.objects.held_out else [])
     for split, object_ids in splits:
-        image_env, state_env = make_env(object_ids, "images"), make_env(object_ids, "state")
+        image_env, state_env = functools.partial(make_env, object_ids, "images"), functools.partial(make_env, object_ids, "state")
         specs = evaluation_episodes(params, object_ids)
         results: dict[str, list[dict]] = {}
         frames: list[list[np.ndarray]] = [[] for _ in specs]
         agent = agent_policy(model)
-        results["agent"] = [{"episode": i, **run_episode(image_env, recording(agent, frames[i]), spec, **settings)}
-                            for i, spec in enumerate(specs)]
+        results["agent"] = run_episodes_alone(image_env, [recording(agent, episode_frames) for episode_frames in frames],
+                                              specs, **settings)
         if split == "train":
-            results["shuffled_images"] = [
-                {"episode": i, **run_episode(image_env, with_images_of(agent, frames[(i + 1) % len(specs)]), spec, **settings)}
-                for i, spec in enumerate(specs)
-            ]
+            results["shuffled_images"] = run_episodes_alone(
+                image_env, [with_images_of(agent, frames[(i + 1) % len(specs)]) for i in range(len(specs))], specs, **settings)
         for name, policy in (("oracle", oracle_policy), ("do_nothing", do_nothing_policy),
                              ("blind", fixed_pose_policy(blind_position, blind_quat))):
-            results[name] = run_episodes(state_env, policy, specs, **settings)
-        image_env.close()
-        state_env.close()
+            results[name] = run_episodes_alone(state_env, policy, specs, **settings)
         for name, episode_rows in results.items():
             per_object.setdefault(split, {})[name] = summarize_per_object(episode_rows)
             rows.extend({"policy": name, "split": split, "episode_seed": params.evaluate.episode_seed, **r} for r in episode_rows)

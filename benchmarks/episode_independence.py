@@ -1,0 +1,73 @@
+"""Does an evaluation episode's result depend on the episodes run before it in the same env? (JSON)
+
+The evaluation runs each policy's episode list in one env, in order. An episode's reset puts the robot's
+joints, the gripper and the object back exactly (the joint states after a reset are equal), but PyBullet
+keeps more than the joint states between steps (its contact and solver caches), so the physics after a
+reset may differ in the last bits from that of a fresh env. This runs the first ``--episodes`` evaluation
+episodes of the training objects with the scripted oracle, grasp included, once in one env in order (as
+the evaluate stage did until it ran each episode in an env of its own: ``dqpipe.evaluate.run_episodes_alone``)
+and once each in a fresh env, and reports how far the two differ. Run from the repository root after
+``dvc repro scene``:
+    python benchmarks/episode_independence.py [--episodes N] [--no-grasp] [--set KEY=VALUE ...]
+"""
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from dqpipe.cli import exit_status
+from dqpipe.env import ReachEnv
+from dqpipe.evaluate import evaluation_episodes, oracle_policy, run_episode
+from dqpipe.profile import params_with
+
+ROOT = Path(__file__).resolve().parents[1]
+COMPARED = ("linear_error_m", "angle_error_rad", "return", "grasp_lift_m", "grasp_success")
+
+
+def rate(rows: list[dict]) -> float:
+    return round(sum(bool(r["grasp_success"]) for r in rows) / len(rows), 4)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--no-grasp", action="store_true", help="reach episodes alone, no grasp after them")
+    parser.add_argument("--params", type=Path, default=ROOT / "params.yaml")
+    parser.add_argument("--set", dest="assignments", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="params overrides, e.g. env.max_steps=10 (as `python -m dqpipe.profile --set`)")
+    parser.add_argument("--scene-dir", type=Path, default=ROOT / "data" / "scene")
+    parser.add_argument("--objects-manifest", type=Path, default=ROOT / "data" / "ycb" / "objects.json")
+    args = parser.parse_args()
+    params = params_with(args.params, args.assignments)
+    grasp = None if args.no_grasp else params.evaluate.grasp
+    specs = evaluation_episodes(params, params.objects.train)[: args.episodes]
+
+    def make_env():
+        return ReachEnv(params=params, object_ids=params.objects.train, observation="state",
+                        scene_dir=args.scene_dir, objects_manifest=args.objects_manifest)
+
+    started = time.perf_counter()
+    env = make_env()
+    in_order = [run_episode(env, oracle_policy, spec, grasp=grasp) for spec in specs]
+    env.close()
+    alone = []
+    for spec in specs:
+        env = make_env()
+        alone.append(run_episode(env, oracle_policy, spec, grasp=grasp))
+        env.close()
+    keys = [k for k in COMPARED if k in in_order[0]]
+    differing = [i for i, (a, b) in enumerate(zip(in_order, alone)) if any(a[k] != b[k] for k in keys)]
+    largest = {k: max(abs(float(a[k]) - float(b[k])) for a, b in zip(in_order, alone)) for k in keys}
+    print(json.dumps({
+        "episodes": len(specs), "grasp": grasp is not None,
+        "episodes_that_differ": len(differing), "first_that_differs": differing[0] if differing else None,
+        "largest_difference": largest,
+        "grasp_outcomes_that_differ": sum(a.get("grasp_success") != b.get("grasp_success") for a, b in zip(in_order, alone)),
+        "grasp_success_rate": {"in_order": rate(in_order), "each_alone": rate(alone)} if grasp is not None else None,
+        "seconds": round(time.perf_counter() - started, 1),
+    }, indent=1))
+
+
+if __name__ == "__main__":
+    raise SystemExit(exit_status(main))  # bad params or missing assets: one line, exit 2
