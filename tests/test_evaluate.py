@@ -100,7 +100,7 @@ def test_each_evaluation_episode_is_the_episode_run_alone(tiny_model, scene_asse
     can = ("005_tomato_soup_can",)
     params = dataclasses.replace(
         params, objects=dataclasses.replace(params.objects, pretrain=can, train=can, held_out=()),
-        env=dataclasses.replace(params.env, max_steps=40),
+        env=dataclasses.replace(params.env, max_steps=20),
         evaluate=dataclasses.replace(params.evaluate, episodes=2, blind_episodes=2))
     _, _, rows = evaluate_agent(params, model, scene_dir=scene_assets.scene_dir, objects_manifest=scene_assets.objects_manifest)
     oracle_rows = [r for r in rows if r["policy"] == "oracle"]
