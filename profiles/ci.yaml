@@ -26,5 +26,5 @@ finetune:
   eval_episodes: 2
   warmup_steps: 32
 evaluate:
-  episodes: 4
+  episodes: 3                   # each ends in a grasp (0.5-1 s of physics); the camera check needs 2 or more
   blind_episodes: 20
