@@ -18,7 +18,7 @@ from pathlib import Path
 
 from dqpipe.cli import exit_status
 from dqpipe.env import ReachEnv
-from dqpipe.evaluate import evaluation_episodes, oracle_policy, run_episode
+from dqpipe.evaluate import evaluation_episodes, oracle_policy, run_episodes, run_episodes_alone
 from dqpipe.profile import params_with
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,13 +49,9 @@ def main() -> None:
 
     started = time.perf_counter()
     env = make_env()
-    in_order = [run_episode(env, oracle_policy, spec, grasp=grasp) for spec in specs]
+    in_order = run_episodes(env, oracle_policy, specs, grasp=grasp)
     env.close()
-    alone = []
-    for spec in specs:
-        env = make_env()
-        alone.append(run_episode(env, oracle_policy, spec, grasp=grasp))
-        env.close()
+    alone = run_episodes_alone(make_env, oracle_policy, specs, grasp=grasp)  # as the evaluate stage runs them
     keys = [k for k in COMPARED if k in in_order[0]]
     differing = [i for i, (a, b) in enumerate(zip(in_order, alone)) if any(a[k] != b[k] for k in keys)]
     largest = {k: max(abs(float(a[k]) - float(b[k])) for a, b in zip(in_order, alone)) for k in keys}

@@ -60,10 +60,8 @@ def main() -> None:
         with episodes.open() as handle:
             rows = [r for r in csv.DictReader(handle) if r.get("grasp_lift_m")]
         per_run[run_dir.name] = count_falls(rows, min_fingers(run_dir), args.drop_m)
-    total = {"episodes": sum(r["episodes"] for r in per_run.values()),
-             "fell_off_table": sum(r["fell_off_table"] for r in per_run.values()),
-             "gripped_then_fell": sum(r["gripped_then_fell"] for r in per_run.values()),
-             "successes_among_falls": sum(r["successes_among_falls"] for r in per_run.values())}
+    total = {key: sum(run[key] for run in per_run.values())
+             for key in ("episodes", "fell_off_table", "gripped_then_fell", "successes_among_falls")}
     print(json.dumps({"drop_m": args.drop_m, "total": total, "runs": per_run}, indent=1))
 
 

@@ -248,19 +248,19 @@ def evaluate_agent(params, model_path, *, scene_dir, objects_manifest) -> tuple[
 
     splits = [("train", params.objects.train)] + ([("held_out", params.objects.held_out)] if params.objects.held_out else [])
     for split, object_ids in splits:
-        image_env, state_env = functools.partial(make_env, object_ids, "images"), functools.partial(make_env, object_ids, "state")
+        new_image_env, new_state_env = (functools.partial(make_env, object_ids, observation) for observation in ("images", "state"))
         specs = evaluation_episodes(params, object_ids)
         results: dict[str, list[dict]] = {}
         frames: list[list[np.ndarray]] = [[] for _ in specs]
         agent = agent_policy(model)
-        results["agent"] = run_episodes_alone(image_env, [recording(agent, episode_frames) for episode_frames in frames],
+        results["agent"] = run_episodes_alone(new_image_env, [recording(agent, episode_frames) for episode_frames in frames],
                                               specs, **settings)
         if split == "train":
             results["shuffled_images"] = run_episodes_alone(
-                image_env, [with_images_of(agent, frames[(i + 1) % len(specs)]) for i in range(len(specs))], specs, **settings)
+                new_image_env, [with_images_of(agent, frames[(i + 1) % len(specs)]) for i in range(len(specs))], specs, **settings)
         for name, policy in (("oracle", oracle_policy), ("do_nothing", do_nothing_policy),
                              ("blind", fixed_pose_policy(blind_position, blind_quat))):
-            results[name] = run_episodes_alone(state_env, policy, specs, **settings)
+            results[name] = run_episodes_alone(new_state_env, policy, specs, **settings)
         for name, episode_rows in results.items():
             per_object.setdefault(split, {})[name] = summarize_per_object(episode_rows)
             rows.extend({"policy": name, "split": split, "episode_seed": params.evaluate.episode_seed, **r} for r in episode_rows)
