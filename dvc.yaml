@@ -95,6 +95,7 @@ stages:
       - src/dqpipe/sim
       - src/dqpipe/stats.py
       - src/dqpipe/task.py
+      - src/dqpipe/workers.py
       - data/scene
       - data/ycb/objects
       - data/ycb/objects.json
@@ -153,6 +154,7 @@ stages:
       - src/dqpipe/sim
       - src/dqpipe/stats.py
       - src/dqpipe/task.py
+      - src/dqpipe/workers.py
       - data/scene
       - data/ycb/objects
       - data/ycb/objects.json
@@ -215,6 +217,7 @@ stages:
       - src/dqpipe/stats.py
       - src/dqpipe/tables.py
       - src/dqpipe/task.py
+      - src/dqpipe/workers.py
       - data/scene
       - data/ycb/objects
       - data/ycb/objects.json
@@ -227,7 +230,13 @@ stages:
       - env
       - reward_params
       - sac.device
-      - evaluate
+      # evaluate, but for evaluate.workers (how many episodes run at once does not change a result)
+      - evaluate.episodes
+      - evaluate.episode_seed
+      - evaluate.success_thresholds_m
+      - evaluate.success_threshold_rad
+      - evaluate.blind_episodes
+      - evaluate.grasp
     outs:
       - metrics/eval_per_object.json:
           cache: false

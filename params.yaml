@@ -137,3 +137,4 @@ evaluate:
     hold_seconds: 1.0                # hold still at home, then judge:
     min_fingers: 2                   # success: this many fingers on the object, which touches nothing else,
     min_lift_m: 0.05                 # and is this much higher than it started
+  workers: 0                         # processes running episodes at once (0: one per CPU); the results do not depend on it

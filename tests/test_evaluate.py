@@ -2,6 +2,13 @@
 
 import csv
 import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,7 +33,7 @@ def tiny_model(small_params, scene_assets, tmp_path_factory):
         env=dataclasses.replace(p.env, max_steps=6),
         sac=dataclasses.replace(p.sac, batch_size=8, buffer_size=200, learning_starts=12, torch_threads=1),
         finetune=dataclasses.replace(p.finetune, steps=24, eval_every=24, eval_episodes=2),
-        evaluate=dataclasses.replace(p.evaluate, episodes=4),
+        evaluate=dataclasses.replace(p.evaluate, episodes=4, workers=1),
         objects=dataclasses.replace(p.objects, held_out=()),
     )
     root = tmp_path_factory.mktemp("evaluate")
@@ -112,6 +119,60 @@ def test_each_evaluation_episode_is_the_episode_run_alone(tiny_model, scene_asse
         env.close()
         for key in ("return", "linear_error_m", "angle_error_rad", "grasp_lift_m", "grasp_success"):
             assert oracle_rows[index][key] == alone[key], (index, key)
+
+
+def test_evaluation_rows_depend_on_neither_the_worker_count_nor_torch_s_threads(tiny_model, scene_assets):
+    """Each episode runs in an env of its own, so ``evaluate.workers`` processes run them at once: the rows (and so
+    every figure) are those of one worker. Regression: the agent acted with torch's thread count, by default the
+    machine's cores, and its actions, so its rows, differed in the last bits between thread counts."""
+    import torch
+
+    params, model = tiny_model
+    params = dataclasses.replace(params, objects=dataclasses.replace(params.objects, held_out=()),
+                                 evaluate=dataclasses.replace(params.evaluate, episodes=2, blind_episodes=2))
+    threads = torch.get_num_threads()
+    outputs = []
+    try:
+        for torch_threads, workers in ((2, 1), (1, 1), (1, 2)):
+            torch.set_num_threads(torch_threads)
+            run = dataclasses.replace(params, evaluate=dataclasses.replace(params.evaluate, workers=workers))
+            metrics, per_object, rows = evaluate_agent(run, model, scene_dir=scene_assets.scene_dir,
+                                                       objects_manifest=scene_assets.objects_manifest)
+            assert torch.get_num_threads() == torch_threads  # the evaluation leaves the caller's threads alone
+            metrics.pop("wall_seconds")
+            outputs.append(json.dumps([metrics, per_object, rows], default=str))  # NaN equals NaN here
+    finally:
+        torch.set_num_threads(threads)
+    assert len(json.loads(outputs[0])[2]) == 2 * 5  # agent, camera check and three baselines
+    assert outputs[0] == outputs[1], "the rows depend on torch's thread count"
+    assert outputs[1] == outputs[2], "the rows depend on the number of worker processes"
+
+
+@pytest.mark.slow
+def test_ctrl_c_during_an_evaluation_in_workers_gives_one_line_and_leaves_no_process(tiny_model, scene_assets, tmp_path):
+    """A Ctrl-C reaches the whole process group, workers and their fork server included: the stage exits 130 with
+    its one line, no worker prints a traceback, none is left running, and nothing is written."""
+    params, model = tiny_model
+    params_file = tmp_path / "params.yaml"
+    params_file.write_text(json.dumps(dataclasses.asdict(
+        dataclasses.replace(params, evaluate=dataclasses.replace(params.evaluate, workers=2)))))
+    root = Path(__file__).resolve().parents[1]
+    stage = subprocess.Popen(
+        [sys.executable, str(root / "stages" / "evaluate.py"), "--params", str(params_file), "--model", str(model),
+         "--scene-dir", str(scene_assets.scene_dir), "--objects-manifest", str(scene_assets.objects_manifest),
+         "--metrics-dir", str(tmp_path / "metrics")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # as in a terminal, not a background job
+    time.sleep(6.0)  # the workers started and some episodes ran (the evaluation takes longer)
+    os.killpg(stage.pid, signal.SIGINT)
+    _, err = stage.communicate(timeout=120)
+    assert stage.returncode == 130, err[-2000:]
+    lines = [line for line in err.splitlines() if not line.startswith("pybullet build time")]
+    assert lines == ["interrupted: finished outputs are kept; re-run to continue"], err[-2000:]
+    assert not (tmp_path / "metrics").exists()
+    time.sleep(0.5)
+    with pytest.raises(ProcessLookupError):  # the group is gone: no worker, no fork server
+        os.killpg(stage.pid, 0)
 
 
 def test_best_fixed_pose_is_the_geometric_median_and_orientation_medoid():

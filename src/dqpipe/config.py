@@ -248,6 +248,9 @@ class EvaluateParams:
     blind_episodes: int = dataclasses.field(metadata=_check(_positive))
     """Training-distribution episodes (not the evaluation list) the blind baseline's fixed pose is fitted to."""
     grasp: GraspParams = GRASP_BEFORE_PARAMS
+    workers: int = dataclasses.field(default=0, metadata=_check(_non_negative))
+    """Processes running evaluation episodes at once (0: one per CPU). Every episode runs in an env of its own, so
+    the results do not depend on it (not a DVC dependency; params files from before it mean 0)."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -14,21 +14,29 @@ and ``target_switch_margin_rad`` (how far the object's yaw is from one where the
 equivalent yaw; NaN where it never does); the final poses ``tcp_*`` and ``target_*`` (metres, quaternion
 x y z w), from which any other error can be computed again; given ``grasp`` (``evaluate.grasp``) also the
 manipulation outcome (``grasp_success`` ...).
+
+Every evaluation episode runs in an env of its own, so a row depends on its policy and spec alone and the
+episodes can run in any order, in ``evaluate.workers`` processes at once (:class:`EpisodeJob`,
+:class:`EpisodeRunner`, :mod:`dqpipe.workers`): the rows are the same for any number of workers.
 """
 
 from __future__ import annotations
 
-import functools
+import concurrent.futures
+import contextlib
+import dataclasses
 import itertools
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
 
 import numpy as np
 
-from dqpipe.config import SUCCESS_RADIUS_M, GraspParams
+from dqpipe.config import SUCCESS_RADIUS_M, GraspParams, Params
 from dqpipe.manipulation import grasp_and_carry_home
 from dqpipe.stats import success_key, summarize, summarize_per_object, summarize_reach  # noqa: F401 (re-exported)
 from dqpipe.task import EpisodeSpec, episode_list, equivalent_angle_error, target_switch_margin
+from dqpipe.workers import job_executor, worker_count
 
 Policy = Callable[[dict, object], np.ndarray]
 
@@ -164,6 +172,15 @@ def run_episodes(env, policy: Policy, specs: Sequence[EpisodeSpec], **kwargs) ->
     return rows
 
 
+def run_episode_alone(make_env: Callable[[], object], policy: Policy, spec: EpisodeSpec, **kwargs) -> dict:
+    """``run_episode`` in an env of its own: ``make_env()``, closed after the episode."""
+    env = make_env()
+    try:
+        return run_episode(env, policy, spec, **kwargs)
+    finally:
+        env.close()
+
+
 def run_episodes_alone(make_env: Callable[[], object], policies: Policy | Sequence[Policy], specs: Sequence[EpisodeSpec],
                        **kwargs) -> list[dict]:
     """``run_episode`` for each spec in an env of its own (``make_env()``, closed after it), numbered in order;
@@ -176,14 +193,109 @@ def run_episodes_alone(make_env: Callable[[], object], policies: Policy | Sequen
     and the spec alone, whatever ran before it.
     """
     policies = list(policies) if isinstance(policies, Sequence) else [policies] * len(specs)
-    rows = []
-    for index, (policy, spec) in enumerate(zip(policies, specs, strict=True)):
-        env = make_env()
-        try:
-            rows.append({"episode": index, **run_episode(env, policy, spec, **kwargs)})
-        finally:
-            env.close()
-    return rows
+    return [{"episode": index, **run_episode_alone(make_env, policy, spec, **kwargs)}
+            for index, (policy, spec) in enumerate(zip(policies, specs, strict=True))]
+
+
+WORKER_PRELOAD = ("dqpipe.evaluate", "dqpipe.env", "dqpipe.learn.agent")
+"""What a worker needs, imported once by the fork server before it forks them."""
+IMAGE_POLICIES = ("agent", "shuffled_images")
+"""The policies that see the cameras; the others (``oracle``, ``do_nothing``, ``blind``) run on state-only envs."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluationSetup:
+    """What any process needs to run one agent's evaluation episodes (picklable: a worker builds from it)."""
+
+    params: Params
+    model_path: Path
+    scene_dir: Path
+    objects_manifest: Path
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeJob:
+    """One evaluation episode: ``policy`` (agent | shuffled_images | oracle | do_nothing | blind) on ``spec``, in an
+    env drawing from ``object_ids``. ``record``: also return the images the agent saw, step by step;
+    ``images``: for ``shuffled_images``, the images another episode showed (uint8 (6, H, W) per step);
+    ``pose``: for ``blind``, its fixed pose, base frame (position m, quaternion x y z w)."""
+
+    policy: str
+    object_ids: tuple[str, ...]
+    spec: EpisodeSpec
+    record: bool = False
+    images: tuple[np.ndarray, ...] | None = None
+    pose: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+
+
+class EpisodeRunner:
+    """Runs :class:`EpisodeJob`\\ s in this process, each in a fresh env, the agent's with one torch thread (its
+    actions depend on its thread count); loads the agent at the first job that needs it. Returns
+    ``(row, images or None)`` per job."""
+
+    def __init__(self, setup: EvaluationSetup) -> None:
+        self.setup = setup
+        self._model = None
+
+    def __getstate__(self) -> dict:  # a worker gets the setup, and loads the agent itself
+        return {"setup": self.setup, "_model": None}
+
+    def load_agent(self):
+        """The agent (loaded once): a model that does not fit the params fails here, in one line."""
+        if self._model is None:
+            self._model = load_evaluated_agent(self.setup.params, self.setup.model_path)
+        return self._model
+
+    def __call__(self, job: EpisodeJob) -> tuple[dict, list[np.ndarray] | None]:
+        from dqpipe.env import ReachEnv
+
+        setup, params = self.setup, self.setup.params
+        frames: list[np.ndarray] | None = [] if job.record else None
+        privileged = False  # a state env's observation holds the target anyway
+        if job.policy in IMAGE_POLICIES:
+            model = self.load_agent()
+            policy = agent_policy(model)
+            privileged = "target" in model.observation_space.spaces
+            if job.policy == "shuffled_images":
+                policy = with_images_of(policy, job.images)
+            if frames is not None:
+                policy = recording(policy, frames)
+        elif job.policy == "blind":
+            policy = fixed_pose_policy(*job.pose)
+        else:
+            policy = {"oracle": oracle_policy, "do_nothing": do_nothing_policy}[job.policy]
+
+        def make_env():
+            return ReachEnv(reward=params.reward, object_ids=job.object_ids, params=params, scene_dir=setup.scene_dir,
+                            objects_manifest=setup.objects_manifest, privileged=privileged,
+                            observation="images" if job.policy in IMAGE_POLICIES else "state")
+
+        with one_torch_thread() if job.policy in IMAGE_POLICIES else contextlib.nullcontext():
+            row = run_episode_alone(make_env, policy, job.spec, grasp=params.evaluate.grasp,
+                                    success_thresholds_m=params.evaluate.success_thresholds_m,
+                                    success_threshold_rad=params.evaluate.success_threshold_rad)
+        return row, frames
+
+
+@contextlib.contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """torch computes with one thread inside (the thread count it had comes back after)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+def load_evaluated_agent(params: Params, model_path: Path):
+    """The agent at ``model_path``, checked against ``params``' cameras, on ``sac.device`` (``auto``: the CPU; one
+    image at a time gains nothing from a GPU)."""
+    from dqpipe.learn.agent import load_agent
+
+    return load_agent(model_path, params.scene.camera_resolution, device="cpu" if params.sac.device == "auto" else params.sac.device)
 
 
 def evaluation_episodes(params, object_ids) -> list[EpisodeSpec]:
@@ -199,7 +311,8 @@ def evaluate_agent(params, model_path, *, scene_dir, objects_manifest) -> tuple[
     ``do_nothing`` (stays at home); ``blind`` (drives to the best fixed pose of a separate sample of
     ``evaluate.blind_episodes`` training-distribution episodes, never looking); and, on the training
     objects, ``shuffled_images`` (the agent fed episode i+1's images in episode i, its TCP input untouched:
-    an agent that uses its cameras gets clearly worse).
+    an agent that uses its cameras gets clearly worse). Each episode in an env of its own, ``evaluate.workers``
+    at once.
 
     Returns ``(metrics, per_object, rows)``: ``metrics`` is ``eval.json``'s content (agent figures at the
     top level, the oracle's under ``oracle``, the others under ``baselines`` and ``ablation``, the
@@ -207,69 +320,65 @@ def evaluate_agent(params, model_path, *, scene_dir, objects_manifest) -> tuple[
     the same figures for each object (``eval_per_object.json``); ``rows`` one dict per episode and policy
     (``eval_episodes.csv``).
     """
-    from pathlib import Path
-
     from dqpipe.env import ReachEnv
     from dqpipe.errors import AssetError
-    from dqpipe.learn.agent import load_agent
 
     model_path = Path(model_path)
     if not model_path.exists():
         raise AssetError(f"{model_path} not found: run `dvc repro finetune` first")
     started = time.perf_counter()
-    model = load_agent(model_path, params.scene.camera_resolution,
-                       device="cpu" if params.sac.device == "auto" else params.sac.device)
-    privileged = "target" in model.observation_space.spaces
-    settings = {
-        "grasp": params.evaluate.grasp,
-        "success_thresholds_m": params.evaluate.success_thresholds_m,
-        "success_threshold_rad": params.evaluate.success_threshold_rad,
-    }
-    # Under "run", not top level: `dvc exp show` would otherwise qualify the params `reward` and `seed`
-    # as `params.yaml:reward` to tell them from these, and `--keep reward` would no longer find them.
-    metrics = {"episodes": params.evaluate.episodes, "episode_seed": params.evaluate.episode_seed,
-               "run": {"reward": params.reward, "reward_form": params.reward_form, "encoder": params.sac.encoder,
-                       "seed": params.seed, "model": model_path.as_posix()}}
-    rows: list[dict] = []
-    per_object: dict = {}
     scene = params.scene
-
-    def make_env(object_ids, observation):
-        return ReachEnv(reward=params.reward, object_ids=object_ids, params=params, scene_dir=scene_dir,
-                        objects_manifest=objects_manifest, privileged=privileged, observation=observation)
-
+    splits = [("train", tuple(params.objects.train))]
+    splits += [("held_out", tuple(params.objects.held_out))] if params.objects.held_out else []
+    specs = {split: evaluation_episodes(params, object_ids) for split, object_ids in splits}
+    runner = EpisodeRunner(EvaluationSetup(params, model_path, Path(scene_dir), Path(objects_manifest)))
+    runner.load_agent()  # here, before any worker starts: a model that does not fit the params fails in one line
     # The blind pose: from training-distribution episodes that are not the evaluation list.
-    state_env = make_env(params.objects.train, "state")
+    state_env = ReachEnv(reward=params.reward, object_ids=params.objects.train, params=params, scene_dir=scene_dir,
+                         objects_manifest=objects_manifest, observation="state")
     blind_specs = episode_list(params.evaluate.episode_seed + 2, params.evaluate.blind_episodes, params.objects.train,
                                scene.spawn_center_xy_m, scene.spawn_half_extent_m)
     blind_position, blind_quat = best_fixed_pose(sample_targets(state_env, blind_specs))
     state_env.close()
-    metrics["blind_pose"] = {"position_m": blind_position.tolist(), "quat_xyzw": blind_quat.tolist()}
+    blind_pose = (tuple(blind_position.tolist()), tuple(blind_quat.tolist()))
 
-    splits = [("train", params.objects.train)] + ([("held_out", params.objects.held_out)] if params.objects.held_out else [])
-    for split, object_ids in splits:
-        new_image_env, new_state_env = (functools.partial(make_env, object_ids, observation) for observation in ("images", "state"))
-        specs = evaluation_episodes(params, object_ids)
-        results: dict[str, list[dict]] = {}
-        frames: list[list[np.ndarray]] = [[] for _ in specs]
-        agent = agent_policy(model)
-        results["agent"] = run_episodes_alone(new_image_env, [recording(agent, episode_frames) for episode_frames in frames],
-                                              specs, **settings)
-        if split == "train":
-            results["shuffled_images"] = run_episodes_alone(
-                new_image_env, [with_images_of(agent, frames[(i + 1) % len(specs)]) for i in range(len(specs))], specs, **settings)
-        for name, policy in (("oracle", oracle_policy), ("do_nothing", do_nothing_policy),
-                             ("blind", fixed_pose_policy(blind_position, blind_quat))):
-            results[name] = run_episodes_alone(new_state_env, policy, specs, **settings)
-        for name, episode_rows in results.items():
+    jobs = sum(len(split_specs) for split_specs in specs.values()) * 4 + len(specs["train"])
+    futures: dict[tuple[str, str], list[concurrent.futures.Future]] = {}
+    with job_executor(runner, worker_count(params.evaluate.workers, jobs), preload=WORKER_PRELOAD) as submit:
+        # The agent's first: the camera check replays the images of its training-object episodes.
+        for name in ("agent", "oracle", "do_nothing", "blind"):
+            for split, object_ids in splits:
+                futures[split, name] = [
+                    submit(EpisodeJob(name, object_ids, spec, record=(name, split) == ("agent", "train"),
+                                      pose=blind_pose if name == "blind" else None)) for spec in specs[split]]
+        train_ids, train_specs = splits[0][1], specs["train"]
+        shown = [future.result()[1] for future in futures["train", "agent"]]
+        futures["train", "shuffled_images"] = [  # episode i sees the images episode i + 1 showed
+            submit(EpisodeJob("shuffled_images", train_ids, spec, images=tuple(shown[(i + 1) % len(train_specs)])))
+            for i, spec in enumerate(train_specs)]
+        results = {key: [{"episode": index, **future.result()[0]} for index, future in enumerate(key_futures)]
+                   for key, key_futures in futures.items()}
+    # Under "run", not top level: `dvc exp show` would otherwise qualify the params `reward` and `seed`
+    # as `params.yaml:reward` to tell them from these, and `--keep reward` would no longer find them.
+    metrics = {"episodes": params.evaluate.episodes, "episode_seed": params.evaluate.episode_seed,
+               "run": {"reward": params.reward, "reward_form": params.reward_form, "encoder": params.sac.encoder,
+                       "seed": params.seed, "model": model_path.as_posix()},
+               "blind_pose": {"position_m": blind_position.tolist(), "quat_xyzw": blind_quat.tolist()}}
+
+    rows: list[dict] = []
+    per_object: dict = {}
+    for split, _ in splits:
+        split_results = {name: results[split, name]
+                         for name in ("agent", "shuffled_images", "oracle", "do_nothing", "blind") if (split, name) in results}
+        for name, episode_rows in split_results.items():
             per_object.setdefault(split, {})[name] = summarize_per_object(episode_rows)
             rows.extend({"policy": name, "split": split, "episode_seed": params.evaluate.episode_seed, **r} for r in episode_rows)
         section = {
-            **summarize(results["agent"]), "oracle": summarize(results["oracle"]),
-            "baselines": {name: summarize(results[name]) for name in ("do_nothing", "blind")},
+            **summarize(split_results["agent"]), "oracle": summarize(split_results["oracle"]),
+            "baselines": {name: summarize(split_results[name]) for name in ("do_nothing", "blind")},
         }
-        if "shuffled_images" in results:
-            section["ablation"] = {"shuffled_images": summarize(results["shuffled_images"])}
+        if "shuffled_images" in split_results:
+            section["ablation"] = {"shuffled_images": summarize(split_results["shuffled_images"])}
         if split == "train":
             metrics.update(section)
         else:

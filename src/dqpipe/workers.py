@@ -1,0 +1,110 @@
+"""Jobs run in this process or by a pool of worker processes, with the same results, and quiet on Ctrl-C.
+
+:func:`job_executor` gives a ``submit(job) -> Future``. A *runner* is a picklable callable ``runner(job) -> result``;
+each worker gets its own copy (built once, in the worker, so it may load what it needs there). Workers are forked
+by a fork server that imported ``preload`` once: none re-imports torch, and none inherits a thread pool or a
+PyBullet client (the server only imported them; forking a process that has run torch's OpenMP threads is unsafe).
+A Ctrl-C ends the workers at once and quietly; the main process gets the ``KeyboardInterrupt``, alone.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import contextlib
+import multiprocessing
+import os
+import signal
+import threading
+from collections.abc import Callable, Iterator, Sequence
+from multiprocessing import forkserver
+from typing import Any
+
+Submit = Callable[[Any], concurrent.futures.Future]
+
+
+def worker_count(workers: int, jobs: int) -> int:
+    """A worker-count setting (0: one per CPU this process may use) for ``jobs`` jobs: at least 1, at most ``jobs``."""
+    if workers == 0:
+        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(workers, jobs))
+
+
+@contextlib.contextmanager
+def job_executor(runner: Callable[[Any], Any], workers: int, preload: Sequence[str] = ()) -> Iterator[Submit]:
+    """``submit(job) -> Future`` of ``runner(job)``: at once in this process for 1 worker, else in a pool of
+    ``workers`` processes forked by a fork server that imported ``preload``. On an error or an interrupt the
+    jobs not yet started are dropped."""
+    if workers == 1:
+        yield _submit_here(runner)
+        return
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(list(preload))
+    _start_fork_server_deaf_to_ctrl_c()
+    pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context,
+                                                  initializer=_start_worker, initargs=(runner,))
+
+    def submit(job: Any) -> concurrent.futures.Future:
+        with _ctrl_c_held():  # a submit may start a worker: cut short, its process would be lost to the shutdown
+            return pool.submit(_run_in_worker, job)
+
+    try:
+        yield submit
+    except BaseException:
+        # Waiting for the workers (which a Ctrl-C ended too): not waiting would pull the queues away from a worker
+        # still starting, which then prints a traceback.
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
+
+
+def _submit_here(runner: Callable[[Any], Any]) -> Submit:
+    def submit(job: Any) -> concurrent.futures.Future:
+        future: concurrent.futures.Future = concurrent.futures.Future()
+        future.set_result(runner(job))
+        return future
+
+    return submit
+
+
+_WORKER_RUNNER: Callable[[Any], Any] | None = None
+
+
+def _start_worker(runner: Callable[[Any], Any]) -> None:
+    global _WORKER_RUNNER
+    # A Ctrl-C ends a worker at once and quietly: the main process reports it.
+    signal.signal(signal.SIGINT, lambda signum, frame: os._exit(130))
+    _WORKER_RUNNER = runner
+
+
+def _run_in_worker(job: Any) -> Any:
+    assert _WORKER_RUNNER is not None, "_start_worker runs first in every worker"
+    return _WORKER_RUNNER(job)
+
+
+def _start_fork_server_deaf_to_ctrl_c() -> None:
+    """Start the fork server with SIGINT ignored, which it and the workers it forks inherit until they set their
+    own handler: a Ctrl-C while it imports, or while a worker starts, would print their tracebacks."""
+    if threading.current_thread() is not threading.main_thread():
+        forkserver.ensure_running()  # only the main thread may change a signal's handler
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        forkserver.ensure_running()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+@contextlib.contextmanager
+def _ctrl_c_held() -> Iterator[None]:
+    """A Ctrl-C inside is held until the block ends, then raised (in the main thread; elsewhere signals never land)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if caught:
+        raise KeyboardInterrupt
