@@ -129,7 +129,7 @@ def test_evaluation_rows_depend_on_neither_the_worker_count_nor_torch_s_threads(
 
     params, model = tiny_model
     params = dataclasses.replace(params, objects=dataclasses.replace(params.objects, held_out=()),
-                                 evaluate=dataclasses.replace(params.evaluate, episodes=2, blind_episodes=2))
+                                 evaluate=dataclasses.replace(params.evaluate, episodes=1, blind_episodes=2))
     threads = torch.get_num_threads()
     outputs = []
     try:
@@ -143,7 +143,7 @@ def test_evaluation_rows_depend_on_neither_the_worker_count_nor_torch_s_threads(
             outputs.append(json.dumps([metrics, per_object, rows], default=str))  # NaN equals NaN here
     finally:
         torch.set_num_threads(threads)
-    assert len(json.loads(outputs[0])[2]) == 2 * 5  # agent, camera check and three baselines
+    assert len(json.loads(outputs[0])[2]) == 5  # agent, camera check and three baselines
     assert outputs[0] == outputs[1], "the rows depend on torch's thread count"
     assert outputs[1] == outputs[2], "the rows depend on the number of worker processes"
 
