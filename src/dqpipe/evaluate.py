@@ -26,6 +26,7 @@ import concurrent.futures
 import contextlib
 import dataclasses
 import itertools
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -298,6 +299,22 @@ def load_evaluated_agent(params: Params, model_path: Path):
     return load_agent(model_path, params.scene.camera_resolution, device="cpu" if params.sac.device == "auto" else params.sac.device)
 
 
+class EpisodeCount:
+    """Counts finished episodes and prints ``line`` (``{done}``, ``{minutes}``) at each tenth of ``total``: a long
+    evaluation says how far it is."""
+
+    def __init__(self, total: int, line: str) -> None:
+        self.total, self.line, self.done = total, line, 0
+        self.started = time.perf_counter()
+        self._lock = threading.Lock()
+
+    def one_done(self, _future=None) -> None:
+        with self._lock:  # workers' results arrive on the pool's thread
+            self.done += 1
+            if self.done * 10 // self.total != (self.done - 1) * 10 // self.total:
+                print(self.line.format(done=self.done, minutes=(time.perf_counter() - self.started) / 60), flush=True)
+
+
 def evaluation_episodes(params, object_ids) -> list[EpisodeSpec]:
     """The fixed evaluation list of ``object_ids`` (``evaluate.episode_seed``): the same for every agent."""
     return episode_list(params.evaluate.episode_seed, params.evaluate.episodes, object_ids,
@@ -344,7 +361,15 @@ def evaluate_agent(params, model_path, *, scene_dir, objects_manifest) -> tuple[
 
     jobs = sum(len(split_specs) for split_specs in specs.values()) * 4 + len(specs["train"])
     futures: dict[tuple[str, str], list[concurrent.futures.Future]] = {}
-    with job_executor(runner, worker_count(params.evaluate.workers, jobs), preload=WORKER_PRELOAD) as submit:
+    workers = worker_count(params.evaluate.workers, jobs)
+    progress = EpisodeCount(jobs, f"evaluate: {{done}}/{jobs} episodes ({workers} at a time), {{minutes:.1f}} min")
+    with job_executor(runner, workers, preload=WORKER_PRELOAD) as submit_job:
+
+        def submit(job: EpisodeJob) -> concurrent.futures.Future:
+            future = submit_job(job)
+            future.add_done_callback(progress.one_done)
+            return future
+
         # The agent's first: the camera check replays the images of its training-object episodes.
         for name in ("agent", "oracle", "do_nothing", "blind"):
             for split, object_ids in splits:
