@@ -80,6 +80,19 @@ def test_editing_the_report_retrains_nothing():
             assert not covered(module, deps), (name, module.name)
 
 
+def test_evaluate_depends_on_every_evaluate_param_but_its_worker_count():
+    """The evaluate stage lists the evaluate section key by key, to leave out ``evaluate.workers`` (how many episodes
+    run at once changes no result): a key added to the section must be added there too."""
+    import dataclasses
+
+    from dqpipe.config import EvaluateParams
+
+    params = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]["evaluate"]["params"]
+    listed = {name.removeprefix("evaluate.") for name in params if isinstance(name, str) and name.startswith("evaluate.")}
+    assert "evaluate" not in params
+    assert listed == {field.name for field in dataclasses.fields(EvaluateParams)} - {"workers"}
+
+
 def test_bytecode_is_not_an_input():
     patterns = (ROOT / ".dvcignore").read_text().split()
     assert "__pycache__/" in patterns and "*.pyc" in patterns
