@@ -10,9 +10,11 @@ the repository root after ``dvc repro scene``:
 """
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -57,7 +59,9 @@ def main() -> None:
             for name, workers in settings.items():
                 run_params = dataclasses.replace(params, evaluate=dataclasses.replace(params.evaluate, workers=workers))
                 started = time.perf_counter()
-                _, _, rows = evaluate_agent(run_params, model, scene_dir=args.scene_dir, objects_manifest=args.objects_manifest)
+                with contextlib.redirect_stdout(sys.stderr):  # the stage's progress lines: stdout is this JSON's
+                    _, _, rows = evaluate_agent(run_params, model, scene_dir=args.scene_dir,
+                                                objects_manifest=args.objects_manifest)
                 seconds[name].append(round(time.perf_counter() - started, 2))
                 rows_seen.append(json.dumps(rows, default=str))  # NaN equals NaN here, unlike in a dict
     medians = {name: statistics.median(values) for name, values in seconds.items()}
