@@ -396,7 +396,8 @@ def test_aggregate_groups_runs_by_configuration_never_averaging_two(tmp_path):
     for d in dirs[:2]:  # dq seeds 1 and 2 in the progress form
         _set_params(d, reward_form="progress")
     _set_params(dirs[1], sac__gamma=0.95)  # ... and one of them with another discount
-    _set_params(dirs[3], assets__ycb_base_url="file:///elsewhere", sac__torch_threads=2)  # where from, how fast: same config
+    _set_params(dirs[3], assets__ycb_base_url="file:///elsewhere", sac__torch_threads=2,  # where from, how fast:
+                evaluate__workers=4)                                                     # the same config
     for d in dirs:  # one commit, but for the last run: other code, never averaged with the rest
         (d / "git-revision").write_text(("b" if d == dirs[5] else "a") * 40 + "\n")
     runs = [load_run(d) for d in dirs]
