@@ -5,7 +5,7 @@ joints, the gripper and the object back exactly (the joint states after a reset 
 keeps more than the joint states between steps (its contact and solver caches), so the physics after a
 reset may differ in the last bits from that of a fresh env. This runs the first ``--episodes`` evaluation
 episodes of the training objects with the scripted oracle, grasp included, once in one env in order (as
-the evaluate stage did until it ran each episode in an env of its own: ``dqpipe.evaluate.run_episodes_alone``)
+the evaluate stage did until it ran each episode in an env of its own: ``dqpipe.evaluate.run_episode_alone``)
 and once each in a fresh env, and reports how far the two differ. Run from the repository root after
 ``dvc repro scene``:
     python benchmarks/episode_independence.py [--episodes N] [--no-grasp] [--set KEY=VALUE ...]
@@ -51,7 +51,7 @@ def main() -> None:
     env = make_env()
     in_order = run_episodes(env, oracle_policy, specs, grasp=grasp)
     env.close()
-    alone = run_episodes_alone(make_env, oracle_policy, specs, grasp=grasp)  # as the evaluate stage runs them
+    alone = run_episodes_alone(make_env, oracle_policy, specs, grasp=grasp)  # each as the evaluate stage runs it
     keys = [k for k in COMPARED if k in in_order[0]]
     differing = [i for i, (a, b) in enumerate(zip(in_order, alone)) if any(a[k] != b[k] for k in keys)]
     largest = {k: max(abs(float(a[k]) - float(b[k])) for a, b in zip(in_order, alone)) for k in keys}

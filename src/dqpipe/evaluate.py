@@ -242,9 +242,14 @@ class EpisodeRunner:
         return {"setup": self.setup, "_model": None}
 
     def load_agent(self):
-        """The agent (loaded once): a model that does not fit the params fails here, in one line."""
+        """The agent (loaded once), on ``sac.device`` (``auto``: the CPU; one image at a time gains nothing from a
+        GPU): a model that does not fit the params' cameras fails here, in one line."""
         if self._model is None:
-            self._model = load_evaluated_agent(self.setup.params, self.setup.model_path)
+            from dqpipe.learn.agent import load_agent
+
+            params = self.setup.params
+            self._model = load_agent(self.setup.model_path, params.scene.camera_resolution,
+                                     device="cpu" if params.sac.device == "auto" else params.sac.device)
         return self._model
 
     def __call__(self, job: EpisodeJob) -> tuple[dict, list[np.ndarray] | None]:
@@ -289,14 +294,6 @@ def one_torch_thread() -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(threads)
-
-
-def load_evaluated_agent(params: Params, model_path: Path):
-    """The agent at ``model_path``, checked against ``params``' cameras, on ``sac.device`` (``auto``: the CPU; one
-    image at a time gains nothing from a GPU)."""
-    from dqpipe.learn.agent import load_agent
-
-    return load_agent(model_path, params.scene.camera_resolution, device="cpu" if params.sac.device == "auto" else params.sac.device)
 
 
 class EpisodeCount:
