@@ -69,6 +69,7 @@ env:
   workspace_low_xy_m: [-0.35, -0.85] # goals are clipped to this box (base frame) ...
   workspace_high_xy_m: [0.35, -0.15]
   max_tcp_height_m: 0.5              # ... and below this height (the floor is min_tcp_height_m)
+  symmetric_target: home             # home: the equivalent grasp nearest the home yaw, fixed | nearest: nearest the TCP, every step
 
 reward_params:
   eta: 3.0

@@ -268,6 +268,44 @@ def test_a_box_reached_the_other_way_round_is_an_equivalent_grasp(env):
     assert row["angle_error_equivalent_rad"] == pytest.approx(row["angle_error_rad"], abs=1e-6) and row["angle_error_rad"] < 0.05
 
 
+def test_with_the_nearest_symmetric_target_a_box_reached_the_other_way_round_is_paid_as_reached(
+        scene_assets, small_params, env):
+    """``env.symmetric_target: nearest``: the reward measures to the equivalent grasp nearest the TCP, chosen
+    again after every step, so the foam brick reached turned by π ends at its target (angle ~0, not ~π) and is
+    paid for it; the target never jumps with the object (no switch margin)."""
+    from scipy.spatial.transform import Rotation
+
+    from dqpipe.task import equivalent_angle_error
+
+    nearest = ReachEnv(params=small_params, scene_dir=scene_assets.scene_dir, objects_manifest=scene_assets.objects_manifest,
+                       object_ids=scene_assets.object_ids, reward_form="progress", symmetric_target="nearest")
+    home = ReachEnv(params=small_params, scene_dir=scene_assets.scene_dir, objects_manifest=scene_assets.objects_manifest,
+                    object_ids=scene_assets.object_ids, reward_form="progress")
+    spec = EpisodeSpec("061_foam_brick", (0.0, -0.5), 0.3)
+    rows, errors = {}, []
+    try:
+        for name, reach_env in (("nearest", nearest), ("home", home)):
+            reach_env.reset(seed=0, options={"episode": spec})
+            home_target = reach_env.home_target_quat_xyzw.copy()
+            turned = (Rotation.from_euler("z", np.pi) * Rotation.from_quat(home_target)).as_quat()
+            episode_return = 0.0
+            for _ in range(small_params.env.max_steps):
+                _, reward, _, _, info = reach_env.step(reach_env.oracle_action(goal_quat_xyzw=turned))
+                episode_return += reward
+                if name == "nearest":
+                    # The error the reward measured is the equivalent angle to the (fixed) home target.
+                    errors.append((info["dq_theta"], equivalent_angle_error(info["tcp_quaternion_xyzw"], home_target, 2)))
+            rows[name] = {"return": episode_return, "angle": info["angle_error_rad"],
+                          "margin": reach_env.task.target_switch_margin()}
+    finally:
+        nearest.close()
+        home.close()
+    np.testing.assert_allclose(*zip(*errors), atol=1e-6)
+    assert rows["nearest"]["angle"] < 0.05 and rows["home"]["angle"] > np.pi - 0.1
+    assert rows["nearest"]["return"] > rows["home"]["return"] + 1.0
+    assert np.isnan(rows["nearest"]["margin"]) and 0 <= rows["home"]["margin"] <= np.pi / 2
+
+
 def test_grasp_of_an_untouched_object_fails(env, small_params):
     env.reset(seed=0, options={"episode": EpisodeSpec("005_tomato_soup_can", (0.1, -0.6), 0.0)})
     # The TCP is still at home, far above the can.

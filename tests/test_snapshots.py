@@ -47,6 +47,33 @@ def test_each_scene_is_its_object_placement_with_tcp_poses_about_its_target(smal
     assert (grey[0] - grey[-1]).abs().mean() > 1.0  # a new view each frame
 
 
+def test_with_the_nearest_symmetric_target_each_frame_is_labelled_with_the_grasp_nearest_its_tcp(
+        small_params, scene_assets):
+    """``env.symmetric_target: nearest``: a posed frame's label is the equivalent grasp nearest that frame's TCP,
+    the target the reward would measure to there; turned by up to ±3 rad, some frames of a two-fold object are
+    labelled with the half-turned grasp."""
+    from dqpipe.task import equivalent_angle_error
+
+    env = ReachEnv(params=small_params, object_ids=["061_foam_brick"], scene_dir=scene_assets.scene_dir,
+                   objects_manifest=scene_assets.objects_manifest, privileged=True, symmetric_target="nearest")
+    spec = episode_list(7, 1, ["061_foam_brick"], small_params.scene.spawn_center_xy_m,
+                        small_params.scene.spawn_half_extent_m)[0]
+    poses = SnapshotPoses(frames_per_scene=12, yaw_offset_rad=3.0, position_noise_m=0.01, tilt_rad=0.05)
+    snapshots = collect_snapshots(env, [spec], poses, np.random.default_rng(0))
+    env.reset(options={"episode": spec})
+    home_target = env.home_target_quat_xyzw.copy()
+    turned = 0
+    for i in range(len(snapshots)):
+        tcp, label = _rotation(snapshots.tcp[i].numpy()), _rotation(snapshots.target[i].numpy())
+        # The label is the object's grasp or its half-turned equivalent, at the equivalent angle from the TCP.
+        from_home = (Rotation.from_quat(home_target).inv() * label).magnitude()
+        assert min(from_home, abs(np.pi - from_home)) == pytest.approx(0.0, abs=1e-4)
+        assert (tcp.inv() * label).magnitude() == pytest.approx(equivalent_angle_error(tcp.as_quat(), home_target, 2), abs=1e-4)
+        turned += from_home > np.pi / 2
+    assert 0 < turned < len(snapshots)
+    env.close()
+
+
 def test_snapshots_need_an_aux_head(base_params):
     from dqpipe.config import params_from_dict
 

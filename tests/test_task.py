@@ -12,6 +12,7 @@ from dqpipe.task import (
     episode_list,
     equivalent_angle_error,
     grasp_target,
+    nearest_equivalent_target,
     nearest_equivalent_yaw,
     spawn_quat_xyzw,
     target_switch_margin,
@@ -97,6 +98,30 @@ def test_the_equivalent_angle_is_the_nearest_of_the_equivalent_targets(yaw, tcp,
     assert equivalent_angle_error(tcp, target, CONTINUOUS) <= expected + 1e-6
     tilt = np.arccos(np.clip(-Rotation.from_quat(tcp).apply([0, 0, 1])[2], -1, 1))
     assert equivalent_angle_error(tcp, target, CONTINUOUS) == pytest.approx(tilt, abs=1e-6)
+
+
+@given(st.floats(-np.pi, np.pi), ORIENTATIONS, st.sampled_from([1, 2, 4, CONTINUOUS]))
+def test_the_nearest_equivalent_target_is_equivalent_and_at_the_equivalent_angle(yaw, tcp, symmetry):
+    target = _down(yaw)
+    tcp = np.array(tcp) / np.linalg.norm(tcp)
+    nearest = nearest_equivalent_target(tcp, target, symmetry)
+    # The same grasp under the footprint's symmetry: approach axis down, yaw turned by a multiple of 2π/n.
+    np.testing.assert_allclose(Rotation.from_quat(nearest).apply([0, 0, 1]), [0, 0, -1], atol=1e-9)
+    if symmetry != CONTINUOUS:
+        turns = wrap_angle(tcp_yaw(nearest) - yaw) / (2 * np.pi / symmetry)
+        assert turns == pytest.approx(round(turns), abs=1e-6)
+    # The plain angle to it is the equivalent angle to the target, and it is its own nearest equivalent.
+    assert _angle(tcp, nearest) == pytest.approx(equivalent_angle_error(tcp, target, symmetry), abs=1e-6)
+    assert equivalent_angle_error(tcp, nearest, symmetry) == pytest.approx(_angle(tcp, nearest), abs=1e-6)
+
+
+def test_the_nearest_equivalent_target_is_the_target_itself_where_nothing_is_nearer():
+    target = _down(0.4)
+    for symmetry in (1, 2, 4):
+        assert np.array_equal(nearest_equivalent_target(_down(0.5), target, symmetry), target)
+    assert np.array_equal(nearest_equivalent_target(_down(0.4 + np.pi), target, 1), target)
+    # A box seen from the other side: the half-turned grasp.
+    assert tcp_yaw(nearest_equivalent_target(_down(0.4 + np.pi - 0.1), target, 2)) == pytest.approx(wrap_angle(0.4 + np.pi))
 
 
 def test_a_box_grasped_the_other_way_round_is_no_error_to_the_equivalent_angle():

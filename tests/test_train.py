@@ -434,11 +434,14 @@ def test_runs_of_other_params_leave_an_unfinished_run_to_resume(tiny_params, sce
     assert not first.work_dir.exists() and not first.work_dir.parent.exists()  # the last unfinished run went
 
 
-@pytest.mark.parametrize("offset_rad", [0.0, 1.2])
-def test_oracle_warmup_aims_at_the_target_turned_by_a_yaw_offset(small_params, scene_assets, offset_rad):
+@pytest.mark.parametrize("offset_rad, symmetric_target", [(0.0, "home"), (1.2, "home"), (1.2, "nearest")])
+def test_oracle_warmup_aims_at_the_target_turned_by_a_yaw_offset(small_params, scene_assets, offset_rad, symmetric_target):
     """sac.warmup_yaw_offset_rad: the demonstrations end at the target's orientation without it, and with it at
-    errors spread up to the offset (their gripper's yaw tells no longer the target's)."""
+    errors spread up to the offset (their gripper's yaw tells no longer the target's). The offset turns the home
+    target, fixed for the episode: a target chosen nearest the TCP (the can's follows its yaw) would move on as
+    the TCP turns."""
     import gymnasium as gym
+    from scipy.spatial.transform import Rotation
 
     from dqpipe.env import ReachEnv
     from dqpipe.learn.agent import make_agent
@@ -451,11 +454,13 @@ def test_oracle_warmup_aims_at_the_target_turned_by_a_yaw_offset(small_params, s
         def step(self, action):
             observation, reward, terminated, truncated, info = self.env.step(action)
             if terminated or truncated:
-                self.final_angles.append(info["angle_error_rad"])
+                home_target = Rotation.from_quat(self.env.unwrapped.home_target_quat_xyzw)
+                self.final_angles.append((Rotation.from_quat(info["tcp_quaternion_xyzw"]).inv() * home_target).magnitude())
             return observation, reward, terminated, truncated, info
 
     env = FinalAngles(ReachEnv(params=small_params, object_ids=scene_assets.object_ids, scene_dir=scene_assets.scene_dir,
-                               objects_manifest=scene_assets.objects_manifest, privileged=True, max_steps=25))
+                               objects_manifest=scene_assets.objects_manifest, privileged=True, max_steps=25,
+                               symmetric_target=symmetric_target))
     sac = dataclasses.replace(small_params.sac, warmup="oracle", warmup_noise=0.0, warmup_yaw_offset_rad=offset_rad,
                               learning_starts=150, buffer_size=200, batch_size=8, torch_threads=1)
     make_agent(env, sac, seed=3).learn(150)

@@ -114,6 +114,10 @@ class EnvParams:
     workspace_high_xy_m: tuple[float, float]
     max_tcp_height_m: float = dataclasses.field(metadata=_check(_positive))
     """Goals are clipped to this box (base frame, m); the floor is ``min_tcp_height_m``."""
+    symmetric_target: Literal["home", "nearest"] = "home"
+    """Which of a symmetric footprint's equivalent grasps is the target (``dqpipe.task``): ``home``, the one
+    nearest the TCP's home yaw, fixed for the episode (it jumps by 2π/n where two are equally near); ``nearest``,
+    the one nearest the TCP's orientation, chosen again after every step."""
 
 
 @dataclasses.dataclass(frozen=True)

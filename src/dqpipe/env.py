@@ -220,6 +220,11 @@ class ReachEnv(gym.Env):
         return self.task.target_quat_xyzw
 
     @property
+    def home_target_quat_xyzw(self) -> np.ndarray:
+        """The target's orientation under ``env.symmetric_target: home`` (fixed for the episode)."""
+        return self.task.home_target_quat_xyzw
+
+    @property
     def object_body(self) -> int | None:
         return self.task.object_body
 

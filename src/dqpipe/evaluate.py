@@ -36,7 +36,7 @@ import numpy as np
 from dqpipe.config import SUCCESS_RADIUS_M, GraspParams, Params
 from dqpipe.manipulation import grasp_and_carry_home
 from dqpipe.stats import success_key, summarize, summarize_per_object, summarize_reach  # noqa: F401 (re-exported)
-from dqpipe.task import EpisodeSpec, episode_list, equivalent_angle_error, target_switch_margin
+from dqpipe.task import EpisodeSpec, episode_list, equivalent_angle_error
 from dqpipe.workers import job_executor, worker_count
 
 Policy = Callable[[dict, object], np.ndarray]
@@ -144,8 +144,7 @@ def run_episode(env, policy: Policy, spec: EpisodeSpec, *, grasp: GraspParams | 
     symmetry = unwrapped.catalogue[spec.object_id].symmetry
     row["angle_error_equivalent_rad"] = equivalent_angle_error(info["tcp_quaternion_xyzw"], info["target_quaternion_xyzw"],
                                                                symmetry)
-    row["target_switch_margin_rad"] = target_switch_margin(info["target_quaternion_xyzw"], symmetry,
-                                                           unwrapped.task.reference_yaw_rad)
+    row["target_switch_margin_rad"] = unwrapped.task.target_switch_margin()
     row.update(pose_columns("tcp", info["tcp_position"], info["tcp_quaternion_xyzw"]))
     row.update(pose_columns("target", info["target_position"], info["target_quaternion_xyzw"]))
     for threshold in success_thresholds_m:

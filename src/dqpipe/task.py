@@ -15,10 +15,13 @@ The grasp target of an object (documented per object in ``data/ycb/objects.json`
     object, and the gripper's yaw puts its closing direction across the object's principal
     horizontal axis (the long side of a box, the handle side of a mug...);
   - symmetric objects: a footprint with n-fold symmetry (n = 1, 2 or 4) has n equivalent yaws (2π/n apart; any
-    yaw for a round footprint): the target takes the one nearest the TCP's yaw at reset, so the
-    agent is never asked to turn further than the object requires; it therefore jumps by 2π/n where two
-    are equally near (``target_switch_margin``), and ``equivalent_angle_error`` measures to the nearest
-    of them, which the evaluation reports beside the angle to the target.
+    yaw for a round footprint). With ``env.symmetric_target: home`` (the default) the target takes the one
+    nearest the TCP's home yaw, fixed for the episode, so the agent is never asked to turn further than the
+    object requires; it therefore jumps by 2π/n where two are equally near (``target_switch_margin``), and
+    ``equivalent_angle_error`` measures to the nearest of them, which the evaluation reports beside the angle
+    to the target. With ``nearest`` the target is that nearest equivalent grasp, chosen again from the TCP's
+    orientation after every step (``nearest_equivalent_target``): the reward measures to it, and no object
+    yaw makes the target jump.
 """
 
 from __future__ import annotations
@@ -188,24 +191,42 @@ def tcp_yaw(tcp_quat_xyzw) -> float:
     return float(np.arctan2(x_axis[1], x_axis[0]))
 
 
+def _nearest_equivalent_turn(tcp_quat_xyzw, target_quat_xyzw, symmetry: int) -> tuple[float, float]:
+    """(φ, c): the turn φ (radians) about the table normal that takes the target to the equivalent grasp nearest
+    the TCP's orientation, and c = cos(angle left / 2), in [0, 1]."""
+    # The angle from TCP to Rz(φ)·target is the rotation angle of Rz(φ)·P, P = target·tcp⁻¹ (a conjugate of
+    # tcp⁻¹·Rz(φ)·target); its quaternion's scalar part is cos(φ/2)·w − sin(φ/2)·z.
+    x, y, z, w = (Rotation.from_quat(target_quat_xyzw) * Rotation.from_quat(tcp_quat_xyzw).inv()).as_quat()
+    if symmetry == CONTINUOUS:
+        return 2.0 * float(np.arctan2(-z, w)), float(np.hypot(w, z))
+    half_turns = np.pi * np.arange(symmetry) / symmetry
+    scalars = np.abs(np.cos(half_turns) * w - np.sin(half_turns) * z)
+    nearest = int(np.argmax(scalars))
+    return 2.0 * float(half_turns[nearest]), float(scalars[nearest])
+
+
 def equivalent_angle_error(tcp_quat_xyzw, target_quat_xyzw, symmetry: int) -> float:
     """Rotation angle (radians, [0, π]) from the TCP's orientation to the nearest grasp orientation that the
     object's footprint symmetry makes equivalent to the target's: the target turned about the table normal (z of
     the quaternions' frame) by a multiple of 2π/``symmetry``, or by any angle for a round footprint
     (:data:`CONTINUOUS`: the tilt alone counts). For ``symmetry`` 1 it is the plain angle to the target.
 
-    The task's target is the one of these nearest the TCP's yaw at reset, so it jumps by 2π/n where two are
-    equally near; a grasp of the other one is as good, and this angle does not count it as an error.
+    With ``env.symmetric_target: home`` the task's target is the one of these nearest the TCP's home yaw, so it
+    jumps by 2π/n where two are equally near; a grasp of the other one is as good, and this angle does not
+    count it as an error.
     """
-    # The angle from TCP to Rz(φ)·target is the rotation angle of Rz(φ)·P, P = target·tcp⁻¹ (a conjugate of
-    # tcp⁻¹·Rz(φ)·target); its quaternion's scalar part is cos(φ/2)·w − sin(φ/2)·z.
-    x, y, z, w = (Rotation.from_quat(target_quat_xyzw) * Rotation.from_quat(tcp_quat_xyzw).inv()).as_quat()
-    if symmetry == CONTINUOUS:
-        scalar = np.hypot(w, z)
-    else:
-        half_turns = np.pi * np.arange(symmetry) / symmetry
-        scalar = np.max(np.abs(np.cos(half_turns) * w - np.sin(half_turns) * z))
+    _, scalar = _nearest_equivalent_turn(tcp_quat_xyzw, target_quat_xyzw, symmetry)
     return float(2.0 * np.arccos(np.clip(scalar, 0.0, 1.0)))
+
+
+def nearest_equivalent_target(tcp_quat_xyzw, target_quat_xyzw, symmetry: int) -> np.ndarray:
+    """The grasp orientation (quat_xyzw, the quaternions' frame) equivalent to the target's that is nearest the
+    TCP's: the one :func:`equivalent_angle_error` measures to, so the rotation angle from the TCP to it is that
+    error. The target itself where it is the nearest (returned unchanged, bit for bit)."""
+    turn, _ = _nearest_equivalent_turn(tcp_quat_xyzw, target_quat_xyzw, symmetry)
+    if turn == 0.0:
+        return np.array(target_quat_xyzw, dtype=np.float64)
+    return (Rotation.from_euler("z", turn) * Rotation.from_quat(target_quat_xyzw)).as_quat()
 
 
 NEAR_TARGET_JUMP_RAD = 0.1
@@ -214,8 +235,9 @@ NEAR_TARGET_JUMP_RAD = 0.1
 
 def target_switch_margin(target_quat_xyzw, symmetry: int, reference_yaw_rad: float) -> float:
     """How far (radians about the table normal) the object would have to turn for the task's target to jump to
-    another equivalent yaw: 0 where two equivalent yaws are equally near ``reference_yaw_rad`` (the TCP's yaw at
-    reset), π/n at most. NaN where the target never jumps (symmetry 1, or a round footprint)."""
+    another equivalent yaw: 0 where two equivalent yaws are equally near ``reference_yaw_rad`` (the TCP's home
+    yaw), π/n at most. NaN where the target never jumps (symmetry 1, or a round footprint; and every object
+    under ``env.symmetric_target: nearest``, see :meth:`ReachTask.target_switch_margin`)."""
     if symmetry in (CONTINUOUS, 1):
         return float("nan")
     return float(np.pi / symmetry - abs(wrap_angle(tcp_yaw(target_quat_xyzw) - reference_yaw_rad)))
@@ -242,6 +264,9 @@ class ReachTask:
         self.episode: EpisodeSpec | None = None
         self.target_position = np.zeros(3)
         self.target_quat_xyzw = np.array([0.0, 0.0, 0.0, 1.0])
+        self.home_target_quat_xyzw = self.target_quat_xyzw
+        """The target's orientation under ``env.symmetric_target: home``: the equivalent grasp nearest the TCP's
+        home yaw, fixed for the episode (``target_quat_xyzw`` itself in that mode)."""
         self.previous_error = None
         self.steps = 0
         self.events = {"table_contacts": 0, "knock_overs": 0, "ik_failures": 0}
@@ -251,11 +276,12 @@ class ReachTask:
         self.episode = spec
         self._place_object(spec)
         object_position, object_quat = self.object_pose()
-        self.target_position, self.target_quat_xyzw = grasp_target(
+        self.target_position, self.home_target_quat_xyzw = grasp_target(
             self.catalogue[spec.object_id], object_position, object_quat, self.table_top_base_z_m,
             reference_yaw_rad=self.reference_yaw_rad, grasp_depth_m=self.cfg.grasp_depth_m,
             closing_yaw_offset_rad=self.closing_yaw_offset_rad, min_height_m=self.cfg.min_tcp_height_m,
         )
+        self.target_quat_xyzw = self.target_quat_for(tcp_quat_xyzw)
         self.previous_error = self.measure(tcp_position, tcp_quat_xyzw, self.target_position, self.target_quat_xyzw)
         self.steps = 0
         self.events = {"table_contacts": 0, "knock_overs": 0, "ik_failures": 0}
@@ -264,6 +290,7 @@ class ReachTask:
     def step(self, tcp_position, tcp_quat_xyzw, *, table_contact: bool, ik_failed: bool):
         """Score a finished step from the TCP pose after it: (reward, error, knocked_over, truncated)."""
         self.steps += 1
+        self.target_quat_xyzw = self.target_quat_for(tcp_quat_xyzw)
         error = self.measure(tcp_position, tcp_quat_xyzw, self.target_position, self.target_quat_xyzw)
         reward = self.reward_fn(error, self.previous_error, self.reward_params,
                                 rotation_controlled=self.cfg.action_space == "pose", table_contact=table_contact)
@@ -273,6 +300,22 @@ class ReachTask:
         self.events["knock_overs"] += knocked_over
         self.events["ik_failures"] += ik_failed
         return float(reward), error, knocked_over, self.steps >= self.cfg.max_steps
+
+    def target_quat_for(self, tcp_quat_xyzw) -> np.ndarray:
+        """The target orientation (quat_xyzw, base frame) in force while the TCP has this orientation: the home
+        target (``env.symmetric_target: home``), or its equivalent grasp nearest the TCP (``nearest``)."""
+        if self.cfg.symmetric_target == "home":
+            return self.home_target_quat_xyzw
+        return nearest_equivalent_target(tcp_quat_xyzw, self.home_target_quat_xyzw,
+                                         self.catalogue[self.episode.object_id].symmetry)
+
+    def target_switch_margin(self) -> float:
+        """How far (radians) the object would have to turn for the target to jump (:func:`target_switch_margin`);
+        NaN under ``env.symmetric_target: nearest``, whose target follows the TCP and never jumps with the object."""
+        if self.cfg.symmetric_target == "nearest":
+            return float("nan")
+        return target_switch_margin(self.home_target_quat_xyzw, self.catalogue[self.episode.object_id].symmetry,
+                                    self.reference_yaw_rad)
 
     def object_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """The object's pose in the robot base frame (position m, quat_xyzw)."""

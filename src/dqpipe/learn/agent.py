@@ -142,13 +142,14 @@ class ImageSAC(SAC):
 
     def _warmup_goal_quat(self) -> np.ndarray | None:
         """The demonstration's goal orientation (x, y, z, w; base frame): the target's, turned by this episode's
-        yaw offset (None: the true target)."""
+        yaw offset (None: the true target). The home target's: fixed for the episode, where a target chosen
+        nearest the TCP (``env.symmetric_target: nearest``) would move away as the TCP turns towards it."""
         if not self.warmup_yaw_offset_rad:
             return None
         if self._episode_num != self._yaw_offset_episode:
             self._yaw_offset_episode = self._episode_num
             self._yaw_offset_rad = float(self._warmup_rng.uniform(-self.warmup_yaw_offset_rad, self.warmup_yaw_offset_rad))
-        target = Rotation.from_quat(np.asarray(self.env.get_attr("target_quat_xyzw")[0], dtype=np.float64))
+        target = Rotation.from_quat(np.asarray(self.env.get_attr("home_target_quat_xyzw")[0], dtype=np.float64))
         return (Rotation.from_euler("z", self._yaw_offset_rad) * target).as_quat()
 
     pending_updates = 0

@@ -108,8 +108,7 @@ def collect_snapshots(env: ReachEnv, specs: list[EpisodeSpec], poses: SnapshotPo
     floor = env.robot.table_top_base_z_m + env.cfg.min_tcp_height_m
     for spec in sorted(specs, key=lambda spec: spec.object_id):  # one URDF load per object
         env.reset(options={"episode": spec})
-        target_position, target_rotation = env.target_position, Rotation.from_quat(env.target_quat_xyzw)
-        target_features = pose_features(target_position, env.target_quat_xyzw)
+        target_position, target_rotation = env.target_position, Rotation.from_quat(env.task.home_target_quat_xyzw)
         for _ in range(poses.frames_per_scene):
             share_home = rng.uniform() ** 2
             position = target_position + share_home * (home - target_position) + rng.normal(0.0, poses.position_noise_m, 3)
@@ -123,7 +122,7 @@ def collect_snapshots(env: ReachEnv, specs: list[EpisodeSpec], poses: SnapshotPo
             tcp_position, tcp_quat = env.robot.tcp_pose()
             images.append(env.robot.images())
             tcp.append(pose_features(tcp_position, tcp_quat))
-            target.append(target_features)
+            target.append(pose_features(target_position, env.task.target_quat_for(tcp_quat)))
             objects.append(env.object_ids.index(spec.object_id))
     if not images:
         raise ConfigError("no snapshot pose was within the arm's reach: check sac.aux_snapshot_* and env.home_tcp_xyz_m")
