@@ -37,7 +37,7 @@ os.dup2(2, 1)
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from dqpipe.cli import exit_status
+from dqpipe.cli import add_scene_options, exit_status
 from dqpipe.evaluate import agent_policy, run_episodes  # noqa: E402
 from dqpipe.learn.agent import make_agent  # noqa: E402
 from dqpipe.learn.compute import describe  # noqa: E402
@@ -90,11 +90,7 @@ def validation_rounds(steps: int, eval_every: int) -> int:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--params", type=Path, default=ROOT / "params.yaml")
-    parser.add_argument("--set", dest="assignments", nargs="*", default=[], metavar="KEY=VALUE",
-                        help="params overrides, e.g. sac.train_freq=1 (as `python -m dqpipe.profile --set`)")
-    parser.add_argument("--scene-dir", type=Path, default=ROOT / "data" / "scene")
-    parser.add_argument("--objects-manifest", type=Path, default=ROOT / "data" / "ycb" / "objects.json")
+    add_scene_options(parser, ROOT, "sac.train_freq=1")
     parser.add_argument("--env-steps", type=int, default=400, help="timed steps of (a) and of (d) each")
     parser.add_argument("--train-steps", type=int, default=600, help="timed env steps of (b)")
     parser.add_argument("--warmup-steps", type=int, default=30, help="untimed training steps before (b)")

@@ -16,7 +16,7 @@ import json
 import time
 from pathlib import Path
 
-from dqpipe.cli import exit_status
+from dqpipe.cli import add_scene_options, exit_status
 from dqpipe.env import ReachEnv
 from dqpipe.evaluate import evaluation_episodes, oracle_policy, run_episodes, run_episodes_alone
 from dqpipe.profile import params_with
@@ -33,11 +33,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--no-grasp", action="store_true", help="reach episodes alone, no grasp after them")
-    parser.add_argument("--params", type=Path, default=ROOT / "params.yaml")
-    parser.add_argument("--set", dest="assignments", nargs="*", default=[], metavar="KEY=VALUE",
-                        help="params overrides, e.g. env.max_steps=10 (as `python -m dqpipe.profile --set`)")
-    parser.add_argument("--scene-dir", type=Path, default=ROOT / "data" / "scene")
-    parser.add_argument("--objects-manifest", type=Path, default=ROOT / "data" / "ycb" / "objects.json")
+    add_scene_options(parser, ROOT, "env.max_steps=10")
     args = parser.parse_args()
     params = params_with(args.params, args.assignments)
     grasp = None if args.no_grasp else params.evaluate.grasp

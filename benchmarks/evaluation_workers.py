@@ -19,7 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from dqpipe.cli import exit_status
+from dqpipe.cli import add_scene_options, exit_status
 from dqpipe.profile import params_with
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,11 +30,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2, help="the other setting of evaluate.workers (0: one per CPU)")
     parser.add_argument("--rounds", type=int, default=3, help="evaluations per setting, alternating")
     parser.add_argument("--model", type=Path, help="a saved agent (default: an untrained one of the params)")
-    parser.add_argument("--params", type=Path, default=ROOT / "params.yaml")
-    parser.add_argument("--set", dest="assignments", nargs="*", default=[], metavar="KEY=VALUE",
-                        help="params overrides, e.g. evaluate.episodes=5 (as `python -m dqpipe.profile --set`)")
-    parser.add_argument("--scene-dir", type=Path, default=ROOT / "data" / "scene")
-    parser.add_argument("--objects-manifest", type=Path, default=ROOT / "data" / "ycb" / "objects.json")
+    add_scene_options(parser, ROOT, "evaluate.episodes=5")
     args = parser.parse_args()
     params = params_with(args.params, args.assignments)
 

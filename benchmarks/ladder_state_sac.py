@@ -3,7 +3,8 @@
 The env gives the TCP and target poses (``observation="state"``: no cameras rendered), the reward is
 ``params.yaml``'s representation in the ``progress`` form (or ``--reward-form``), one update per env step.
 It proves that the env, the reward and SAC are coherent, and it is the upper bound the image agent is
-measured against. Validation every ``--eval-every`` steps on the evaluate stage's fixed episode list of
+measured against. With ``--footprint`` the state shows the target as the cameras do, up to the footprint's
+symmetry (``FootprintState``): the rung on which ``env.symmetric_target`` (``--set``) can be compared. Validation every ``--eval-every`` steps on the evaluate stage's fixed episode list of
 the training objects; TCP-to-goal tracking is recorded for every training step.
 
 Run from the repository root after `dvc repro scene`:
@@ -16,6 +17,7 @@ import dataclasses
 import json
 import os
 import time
+from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -27,11 +29,13 @@ import torch  # noqa: E402
 from stable_baselines3 import SAC  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 
-from dqpipe.cli import exit_status
-from dqpipe.config import load_params  # noqa: E402
+from dqpipe.cli import add_scene_options, exit_status  # noqa: E402
 from dqpipe.env import ReachEnv  # noqa: E402
 from dqpipe.evaluate import run_episodes, summarize_reach  # noqa: E402
-from dqpipe.task import episode_list  # noqa: E402
+from dqpipe.profile import params_with  # noqa: E402
+from dqpipe.task import CONTINUOUS, NEAR_TARGET_JUMP_RAD, episode_list, tcp_yaw  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 class RelativeTarget(gym.ObservationWrapper):
@@ -51,10 +55,50 @@ class RelativeTarget(gym.ObservationWrapper):
         return {**observation, "error": error}
 
 
+class FootprintState(gym.ObservationWrapper):
+    """Replaces ``target`` by what the cameras show of it: ``footprint``, the grasp point relative to the TCP
+    (dm, base frame), the footprint's yaw up to its symmetry ((cos nψ, sin nψ) of the home target's yaw ψ for an
+    n-fold footprint; (0, 0) for a round one) and n one-hot (1, 2, 4, round). From this state, as from an image,
+    the home target (``env.symmetric_target: home``) jumps by 2π/n where two equivalent grasps are equally near
+    the home yaw; the nearest one (``nearest``) does not."""
+
+    ORDERS = (1, 2, 4, CONTINUOUS)
+
+    def __init__(self, env):
+        super().__init__(env)
+        kept = {k: v for k, v in env.observation_space.spaces.items() if k != "target"}
+        self.observation_space = spaces.Dict({**kept, "footprint": spaces.Box(-np.inf, np.inf, (9,), np.float32)})
+
+    def observation(self, observation):
+        env = self.env.unwrapped
+        tcp, _ = env.arm.tcp_pose()
+        order = env.catalogue[env.task.episode.object_id].symmetry
+        yaw = tcp_yaw(env.home_target_quat_xyzw)
+        yaw_features = [0.0, 0.0] if order == CONTINUOUS else [np.cos(order * yaw), np.sin(order * yaw)]
+        features = np.concatenate([10.0 * (env.target_position - tcp), yaw_features,
+                                   [float(order == k) for k in self.ORDERS]]).astype(np.float32)
+        return {**{k: v for k, v in observation.items() if k != "target"}, "footprint": features}
+
+
+def home_target_margins(params, objects, specs, scene_dir, objects_manifest) -> np.ndarray:
+    """Each episode's ``target_switch_margin`` (radians) under ``env.symmetric_target: home``, whatever the run's:
+    which episodes lie near a jump of the home target (resets only)."""
+    home = dataclasses.replace(params, env=dataclasses.replace(params.env, symmetric_target="home"))
+    env = ReachEnv(object_ids=objects, params=home, observation="state", scene_dir=scene_dir,
+                   objects_manifest=objects_manifest)
+    margins = []
+    for spec in specs:
+        env.reset(options={"episode": spec})
+        margins.append(env.task.target_switch_margin())
+    env.close()
+    return np.asarray(margins)
+
+
 class Ladder(BaseCallback):
-    def __init__(self, eval_env, specs, eval_every, offset=0):
+    def __init__(self, eval_env, specs, eval_every, offset=0, near_jump=None):
         super().__init__()
         self.eval_env, self.specs, self.eval_every, self.offset = eval_env, specs, eval_every, offset
+        self.near_jump = near_jump
         self.validation, self.goal_errors_m, self.events = [], [], []
 
     def _on_step(self) -> bool:
@@ -66,7 +110,7 @@ class Ladder(BaseCallback):
             self.goal_errors_m.append(float(np.linalg.norm(info["tcp_position"] - goal)))
         step = self.num_timesteps + self.offset  # env steps, the oracle's warm-up included
         if step % self.eval_every == 0:
-            self.validation.append(validate(self.model, self.eval_env, self.specs, step))
+            self.validation.append(validate(self.model, self.eval_env, self.specs, step, self.near_jump))
             recent = self.events[-20:]
             self.validation[-1]["training_events_per_episode"] = {
                 key: float(np.mean([e[key] for e in recent])) for key in recent[0]} if recent else {}
@@ -89,12 +133,23 @@ def prefill_with_oracle(model, env, steps, noise, seed) -> None:
             observation, _ = env.reset()
 
 
-def validate(model, env, specs, step) -> dict:
+def validate(model, env, specs, step, near_jump=None) -> dict:
+    """Mean final errors on ``specs``; with ``near_jump`` (a mask over them), the equivalent angle and the linear
+    error near a jump of the home target and elsewhere."""
     rows = run_episodes(env, lambda obs, _env: model.predict(obs, deterministic=True)[0], specs)
     summary = summarize_reach(rows)
-    return {"step": step, "linear_error_m": summary["linear_error_m"]["mean"],
-            "angle_error_rad": summary["angle_error_rad"]["mean"], "success_20mm": summary["success_20mm"],
-            "ik_failures_per_episode": float(np.mean([r["ik_failures"] for r in rows]))}
+    result = {"step": step, "linear_error_m": summary["linear_error_m"]["mean"],
+              "angle_error_rad": summary["angle_error_rad"]["mean"],
+              "angle_error_equivalent_rad": float(np.mean([r["angle_error_equivalent_rad"] for r in rows])),
+              "success_20mm": summary["success_20mm"],
+              "ik_failures_per_episode": float(np.mean([r["ik_failures"] for r in rows]))}
+    if near_jump is not None:
+        for name, mask in (("near_jump", near_jump), ("elsewhere", ~near_jump)):
+            chosen = [r for r, keep in zip(rows, mask) if keep]
+            result[name] = {"episodes": len(chosen),
+                            "angle_error_equivalent_rad": float(np.mean([r["angle_error_equivalent_rad"] for r in chosen])),
+                            "linear_error_m": float(np.mean([r["linear_error_m"] for r in chosen]))}
+    return result
 
 
 def main() -> None:
@@ -108,27 +163,36 @@ def main() -> None:
                         help="fill the replay buffer with this many steps of the noisy oracle first (they count in --steps)")
     parser.add_argument("--warmup-noise", type=float, default=0.3)
     parser.add_argument("--relative", action="store_true", help="add the target relative to the TCP to the state")
+    parser.add_argument("--footprint", action="store_true",
+                        help="the target as the cameras show it, up to the footprint's symmetry, instead of its pose")
     parser.add_argument("--ent-coef", default="auto", help="SB3's ent_coef: auto (initial α 1) or auto_<initial α>")
     parser.add_argument("--action-space", default=None, help="env.action_space override (pose | position)")
     parser.add_argument("--out", default=None)
     parser.add_argument("--save", default=None, help="save the trained model here")
+    add_scene_options(parser, ROOT, "env.symmetric_target=nearest")
     args = parser.parse_args()
+    if args.relative and args.footprint:
+        parser.error("--relative and --footprint are two states: give one")
     torch.set_num_threads(1)
-    params = load_params()
+    params = params_with(args.params, args.assignments)
     params = dataclasses.replace(params, reward_form=args.reward_form)
     if args.action_space:
         params = dataclasses.replace(params, env=dataclasses.replace(params.env, action_space=args.action_space))
     objects = params.objects.train
-    env = ReachEnv(object_ids=objects, params=params, observation="state")
-    eval_env = ReachEnv(object_ids=objects, params=params, observation="state")
+    scene = {"scene_dir": args.scene_dir, "objects_manifest": args.objects_manifest}
+    env = ReachEnv(object_ids=objects, params=params, observation="state", **scene)
+    eval_env = ReachEnv(object_ids=objects, params=params, observation="state", **scene)
     if args.relative:
         env, eval_env = RelativeTarget(env), RelativeTarget(eval_env)
+    if args.footprint:
+        env, eval_env = FootprintState(env), FootprintState(eval_env)
     specs = episode_list(params.evaluate.episode_seed, params.evaluate.episodes, objects,
                          params.scene.spawn_center_xy_m, params.scene.spawn_half_extent_m)
+    near_jump = home_target_margins(params, objects, specs, **scene) < NEAR_TARGET_JUMP_RAD  # NaN: never near
     model = SAC("MultiInputPolicy", env, seed=args.seed, learning_starts=args.learning_starts,
                 batch_size=params.sac.batch_size, gamma=params.sac.gamma, learning_rate=params.sac.learning_rate,
                 train_freq=1, gradient_steps=1, ent_coef=args.ent_coef, device="cpu")
-    ladder = Ladder(eval_env, specs, args.eval_every, offset=args.oracle_warmup)
+    ladder = Ladder(eval_env, specs, args.eval_every, offset=args.oracle_warmup, near_jump=near_jump)
     started = time.perf_counter()
     if args.oracle_warmup:
         prefill_with_oracle(model, env, args.oracle_warmup, args.warmup_noise, args.seed)
@@ -140,7 +204,9 @@ def main() -> None:
     final = ladder.validation[-1]
     result = {
         "benchmark": "ladder_state_sac", "learner": "stable-baselines3 SAC MultiInputPolicy, state only",
-        "reward": params.reward, "reward_form": args.reward_form, "ent_coef": args.ent_coef, "relative": args.relative, "oracle_warmup": args.oracle_warmup, "seed": args.seed, "steps": args.steps,
+        "reward": params.reward, "reward_form": args.reward_form, "ent_coef": args.ent_coef, "relative": args.relative,
+        "footprint": args.footprint, "symmetric_target": params.env.symmetric_target,
+        "oracle_warmup": args.oracle_warmup, "seed": args.seed, "steps": args.steps,
         "episodes": len(specs), "wall_s": round(time.perf_counter() - started, 1),
         "validation": ladder.validation,
         "final_linear_error_m": final["linear_error_m"], "final_angle_error_rad": final["angle_error_rad"],

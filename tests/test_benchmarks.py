@@ -170,3 +170,23 @@ def test_evaluation_workers_prints_json_with_both_worker_counts_on_the_same_rows
     report = json.loads(result.stdout)
     assert report["rows"] == 5 and report["workers"] == {"one": 1, "several": 2} and report["rows_identical"] is True
     assert all(len(seconds) == 1 and seconds[0] > 0 for seconds in report["seconds"].values())
+
+
+@pytest.mark.parametrize("symmetric_target", ["home", "nearest"])
+def test_the_state_ladder_on_the_footprint_splits_its_validation_by_the_home_target_s_jumps(scene_assets, symmetric_target):
+    """``ladder_state_sac.py --footprint``: SAC on the state the cameras show (the footprint up to its symmetry, no
+    target pose), with either symmetric target, validated near a jump of the home target and elsewhere."""
+    objects = ",".join(scene_assets.object_ids)
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "ladder_state_sac.py"), "--footprint", "--steps", "60",
+         "--eval-every", "60", "--learning-starts", "20",
+         "--scene-dir", str(scene_assets.scene_dir), "--objects-manifest", str(scene_assets.objects_manifest),
+         "--set", f"env.symmetric_target={symmetric_target}", f"objects.train=[{objects}]", "objects.held_out=[]",
+         f"objects.pretrain={scene_assets.object_ids[0]}", "env.max_steps=6", "evaluate.episodes=6"],
+        capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert result.returncode == 0, result.stderr[-2000:]
+    report = json.loads(result.stdout[result.stdout.index("{\n"):])
+    assert report["footprint"] is True and report["symmetric_target"] == symmetric_target
+    final = report["validation"][-1]
+    assert final["near_jump"]["episodes"] + final["elsewhere"]["episodes"] == 6
+    assert 0 <= final["angle_error_equivalent_rad"] <= np.pi

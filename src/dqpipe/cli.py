@@ -47,3 +47,14 @@ def run_stage(main: Callable[[Params, argparse.Namespace], None], paths: dict[st
         parser.add_argument(f"--{name.replace('_', '-')}", dest=name, type=Path, default=Path(default), metavar="PATH")
     args = parser.parse_args(argv)
     return exit_status(lambda: main(load_params(args.params), args))
+
+
+def add_scene_options(parser: argparse.ArgumentParser, root: Path, example: str) -> None:
+    """The options of a benchmark that builds envs: ``--params`` (default: ``root``'s params.yaml), ``--set
+    KEY=VALUE ...`` (overrides, applied by :func:`dqpipe.profile.params_with`; ``example`` shows one), and the
+    scene stage's outputs ``--scene-dir`` and ``--objects-manifest`` (default: ``root``'s ``data/``)."""
+    parser.add_argument("--params", type=Path, default=root / "params.yaml")
+    parser.add_argument("--set", dest="assignments", nargs="*", default=[], metavar="KEY=VALUE",
+                        help=f"params overrides, e.g. {example} (as `python -m dqpipe.profile --set`)")
+    parser.add_argument("--scene-dir", type=Path, default=root / "data" / "scene")
+    parser.add_argument("--objects-manifest", type=Path, default=root / "data" / "ycb" / "objects.json")
