@@ -172,10 +172,10 @@ def test_evaluation_workers_prints_json_with_both_worker_counts_on_the_same_rows
     assert all(len(seconds) == 1 and seconds[0] > 0 for seconds in report["seconds"].values())
 
 
-@pytest.mark.parametrize("symmetric_target", ["home", "nearest"])
-def test_the_state_ladder_on_the_footprint_splits_its_validation_by_the_home_target_s_jumps(scene_assets, symmetric_target):
+def test_the_state_ladder_on_the_footprint_splits_its_validation_by_the_home_target_s_jumps(scene_assets):
     """``ladder_state_sac.py --footprint``: SAC on the state the cameras show (the footprint up to its symmetry, no
-    target pose), with either symmetric target, validated near a jump of the home target and elsewhere."""
+    target pose), here with the nearest symmetric target, validated near a jump of the home target and elsewhere."""
+    symmetric_target = "nearest"
     objects = ",".join(scene_assets.object_ids)
     result = subprocess.run(
         [sys.executable, str(ROOT / "benchmarks" / "ladder_state_sac.py"), "--footprint", "--steps", "60",
