@@ -33,7 +33,7 @@ from dqpipe.cli import add_scene_options, exit_status  # noqa: E402
 from dqpipe.env import ReachEnv  # noqa: E402
 from dqpipe.evaluate import run_episodes, summarize_reach  # noqa: E402
 from dqpipe.profile import params_with  # noqa: E402
-from dqpipe.task import CONTINUOUS, NEAR_TARGET_JUMP_RAD, episode_list, tcp_yaw  # noqa: E402
+from dqpipe.task import CONTINUOUS, NEAR_TARGET_JUMP_RAD, episode_list, tcp_yaw, turned_to_switch_margin  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -80,25 +80,31 @@ class FootprintState(gym.ObservationWrapper):
         return {**{k: v for k, v in observation.items() if k != "target"}, "footprint": features}
 
 
-def home_target_margins(params, objects, specs, scene_dir, objects_manifest) -> np.ndarray:
-    """Each episode's ``target_switch_margin`` (radians) under ``env.symmetric_target: home``, whatever the run's:
-    which episodes lie near a jump of the home target (resets only)."""
+def home_target_margins(params, objects, specs, scene_dir, objects_manifest) -> tuple[np.ndarray, list]:
+    """Under ``env.symmetric_target: home``, whatever the run's (resets only): each episode's
+    ``target_switch_margin`` (radians; NaN where the target never jumps), and each n-fold episode turned until its
+    object is within ``NEAR_TARGET_JUMP_RAD`` of a jump (a uniform margin drawn from ``evaluate.episode_seed``)."""
     home = dataclasses.replace(params, env=dataclasses.replace(params.env, symmetric_target="home"))
     env = ReachEnv(object_ids=objects, params=home, observation="state", scene_dir=scene_dir,
                    objects_manifest=objects_manifest)
-    margins = []
+    rng = np.random.default_rng(params.evaluate.episode_seed)
+    margins, near_jump_specs = [], []
     for spec in specs:
         env.reset(options={"episode": spec})
         margins.append(env.task.target_switch_margin())
+        symmetry = env.catalogue[spec.object_id].symmetry
+        if symmetry in (2, 4):
+            near_jump_specs.append(turned_to_switch_margin(spec, env.home_target_quat_xyzw, symmetry, env.task.reference_yaw_rad,
+                                                           rng.uniform(0.0, NEAR_TARGET_JUMP_RAD)))
     env.close()
-    return np.asarray(margins)
+    return np.asarray(margins), near_jump_specs
 
 
 class Ladder(BaseCallback):
-    def __init__(self, eval_env, specs, eval_every, offset=0, near_jump=None):
+    def __init__(self, eval_env, specs, eval_every, offset=0, near_jump=None, near_jump_specs=()):
         super().__init__()
         self.eval_env, self.specs, self.eval_every, self.offset = eval_env, specs, eval_every, offset
-        self.near_jump = near_jump
+        self.near_jump, self.near_jump_specs = near_jump, near_jump_specs
         self.validation, self.goal_errors_m, self.events = [], [], []
 
     def _on_step(self) -> bool:
@@ -111,6 +117,10 @@ class Ladder(BaseCallback):
         step = self.num_timesteps + self.offset  # env steps, the oracle's warm-up included
         if step % self.eval_every == 0:
             self.validation.append(validate(self.model, self.eval_env, self.specs, step, self.near_jump))
+            if self.near_jump_specs:
+                turned = validate(self.model, self.eval_env, self.near_jump_specs, step)
+                self.validation[-1]["turned_near_jump"] = {"episodes": len(self.near_jump_specs), **{
+                    k: turned[k] for k in ("linear_error_m", "angle_error_rad", "angle_error_equivalent_rad", "success_20mm")}}
             recent = self.events[-20:]
             self.validation[-1]["training_events_per_episode"] = {
                 key: float(np.mean([e[key] for e in recent])) for key in recent[0]} if recent else {}
@@ -165,6 +175,8 @@ def main() -> None:
     parser.add_argument("--relative", action="store_true", help="add the target relative to the TCP to the state")
     parser.add_argument("--footprint", action="store_true",
                         help="the target as the cameras show it, up to the footprint's symmetry, instead of its pose")
+    parser.add_argument("--near-jump", action="store_true",
+                        help="validate also on the n-fold episodes turned to within 0.1 rad of a jump of the home target")
     parser.add_argument("--ent-coef", default="auto", help="SB3's ent_coef: auto (initial α 1) or auto_<initial α>")
     parser.add_argument("--action-space", default=None, help="env.action_space override (pose | position)")
     parser.add_argument("--out", default=None)
@@ -188,11 +200,13 @@ def main() -> None:
         env, eval_env = FootprintState(env), FootprintState(eval_env)
     specs = episode_list(params.evaluate.episode_seed, params.evaluate.episodes, objects,
                          params.scene.spawn_center_xy_m, params.scene.spawn_half_extent_m)
-    near_jump = home_target_margins(params, objects, specs, **scene) < NEAR_TARGET_JUMP_RAD  # NaN: never near
+    margins, near_jump_specs = home_target_margins(params, objects, specs, **scene)
+    near_jump = margins < NEAR_TARGET_JUMP_RAD  # NaN: never near
     model = SAC("MultiInputPolicy", env, seed=args.seed, learning_starts=args.learning_starts,
                 batch_size=params.sac.batch_size, gamma=params.sac.gamma, learning_rate=params.sac.learning_rate,
                 train_freq=1, gradient_steps=1, ent_coef=args.ent_coef, device="cpu")
-    ladder = Ladder(eval_env, specs, args.eval_every, offset=args.oracle_warmup, near_jump=near_jump)
+    ladder = Ladder(eval_env, specs, args.eval_every, offset=args.oracle_warmup, near_jump=near_jump,
+                    near_jump_specs=near_jump_specs if args.near_jump else ())
     started = time.perf_counter()
     if args.oracle_warmup:
         prefill_with_oracle(model, env, args.oracle_warmup, args.warmup_noise, args.seed)

@@ -178,7 +178,7 @@ def test_the_state_ladder_on_the_footprint_splits_its_validation_by_the_home_tar
     symmetric_target = "nearest"
     objects = ",".join(scene_assets.object_ids)
     result = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "ladder_state_sac.py"), "--footprint", "--steps", "60",
+        [sys.executable, str(ROOT / "benchmarks" / "ladder_state_sac.py"), "--footprint", "--near-jump", "--steps", "60",
          "--eval-every", "60", "--learning-starts", "20",
          "--scene-dir", str(scene_assets.scene_dir), "--objects-manifest", str(scene_assets.objects_manifest),
          "--set", f"env.symmetric_target={symmetric_target}", f"objects.train=[{objects}]", "objects.held_out=[]",
@@ -190,3 +190,5 @@ def test_the_state_ladder_on_the_footprint_splits_its_validation_by_the_home_tar
     final = report["validation"][-1]
     assert final["near_jump"]["episodes"] + final["elsewhere"]["episodes"] == 6
     assert 0 <= final["angle_error_equivalent_rad"] <= np.pi
+    # The two-fold foam brick's episodes, turned to the jump (the can's round footprint never jumps).
+    assert final["turned_near_jump"]["episodes"] == 3

@@ -8,6 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from dqpipe.task import (
     CONTINUOUS,
+    EpisodeSpec,
     ObjectInfo,
     episode_list,
     equivalent_angle_error,
@@ -18,6 +19,7 @@ from dqpipe.task import (
     target_switch_margin,
     tcp_yaw,
     tilt_rad,
+    turned_to_switch_margin,
     wrap_angle,
 )
 
@@ -152,6 +154,23 @@ def test_the_switch_margin_is_how_far_the_object_may_turn_before_the_target_jump
     assert not jumps(0.99 * margin) and not jumps(-0.99 * margin)
     for side in ([np.sign(offset)] if abs(offset) > 1e-9 else [-1.0, 1.0]):
         assert jumps(side * (margin + 0.01))
+
+
+@given(st.floats(-np.pi, np.pi), st.floats(-np.pi, np.pi), st.sampled_from([2, 4]), st.floats(0.0, 1.0))
+def test_an_episode_turned_to_a_switch_margin_has_its_target_that_far_from_the_jump(object_yaw, reference, symmetry, share):
+    info = dataclasses.replace(BOX, symmetry=symmetry)
+
+    def target(yaw):
+        return grasp_target(info, [0.0, -0.5, 0.05], spawn_quat_xyzw(info, yaw), 0.0, reference_yaw_rad=reference,
+                            grasp_depth_m=0.03, closing_yaw_offset_rad=np.pi / 2)[1]
+
+    wanted = share * np.pi / symmetry
+    spec = EpisodeSpec(info.id, (0.0, -0.5), object_yaw)
+    turned = turned_to_switch_margin(spec, target(object_yaw), symmetry, reference, wanted)
+    assert turned.object_id == spec.object_id and turned.position_xy_m == spec.position_xy_m
+    margin = target_switch_margin(target(turned.yaw_rad), symmetry, reference)
+    # At a margin of 0 the target may have jumped to the other side: the margin is 0 either way.
+    assert margin == pytest.approx(wanted, abs=1e-6)
 
 
 def test_no_switch_margin_where_the_target_never_jumps():

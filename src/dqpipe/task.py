@@ -243,6 +243,20 @@ def target_switch_margin(target_quat_xyzw, symmetry: int, reference_yaw_rad: flo
     return float(np.pi / symmetry - abs(wrap_angle(tcp_yaw(target_quat_xyzw) - reference_yaw_rad)))
 
 
+def turned_to_switch_margin(spec: EpisodeSpec, target_quat_xyzw, symmetry: int, reference_yaw_rad: float,
+                            margin_rad: float) -> EpisodeSpec:
+    """``spec`` with its object turned about the table normal until the home target's :func:`target_switch_margin`
+    is ``margin_rad`` (in [0, π/n]; ``target_quat_xyzw`` is ``spec``'s home target, for ``symmetry`` n = 2 or 4):
+    the same object and place, its target on the same side of the jump (benchmarks probe policies there)."""
+    if symmetry not in (2, 4):
+        raise ValueError(f"symmetry {symmetry}: only an n-fold footprint's target jumps")
+    offset = wrap_angle(tcp_yaw(target_quat_xyzw) - reference_yaw_rad)
+    margin = np.pi / symmetry - abs(offset)
+    # Turning the object turns its target with it until the jump: |offset| grows by the turn towards its side.
+    side = 1.0 if offset >= 0 else -1.0
+    return dataclasses.replace(spec, yaw_rad=wrap_angle(spec.yaw_rad + side * (margin - margin_rad)))
+
+
 class ReachTask:
     """One reach episode at a time: the object, its grasp target, the reward, the step count and the events.
 
