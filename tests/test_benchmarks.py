@@ -172,14 +172,14 @@ def test_evaluation_workers_prints_json_with_both_worker_counts_on_the_same_rows
     assert all(len(seconds) == 1 and seconds[0] > 0 for seconds in report["seconds"].values())
 
 
-def test_the_state_ladder_on_the_footprint_splits_its_validation_by_the_home_target_s_jumps(scene_assets):
+def test_the_state_ladder_on_the_footprint_splits_its_validation_by_the_home_target_s_jumps(scene_assets, tmp_path):
     """``ladder_state_sac.py --footprint``: SAC on the state the cameras show (the footprint up to its symmetry, no
     target pose), here with the nearest symmetric target, validated near a jump of the home target and elsewhere."""
     symmetric_target = "nearest"
     objects = ",".join(scene_assets.object_ids)
     result = subprocess.run(
         [sys.executable, str(ROOT / "benchmarks" / "ladder_state_sac.py"), "--footprint", "--near-jump", "--steps", "60",
-         "--eval-every", "60", "--learning-starts", "20",
+         "--eval-every", "60", "--learning-starts", "20", "--out", str(tmp_path / "run.json"),
          "--scene-dir", str(scene_assets.scene_dir), "--objects-manifest", str(scene_assets.objects_manifest),
          "--set", f"env.symmetric_target={symmetric_target}", f"objects.train=[{objects}]", "objects.held_out=[]",
          f"objects.pretrain={scene_assets.object_ids[0]}", "env.max_steps=6", "evaluate.episodes=6"],
@@ -192,3 +192,9 @@ def test_the_state_ladder_on_the_footprint_splits_its_validation_by_the_home_tar
     assert 0 <= final["angle_error_equivalent_rad"] <= np.pi
     # The two-fold foam brick's episodes, turned to the jump (the can's round footprint never jumps).
     assert final["turned_near_jump"]["episodes"] == 3
+    # Its table, from the JSON file alone: the run's row and the mean over its one seed.
+    table = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "ladder_table.py"), str(tmp_path / "run.json")],
+                           capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert table.returncode == 0, table.stderr
+    rows = [line for line in table.stdout.splitlines() if line.startswith("| nearest") or line.startswith("| **nearest")]
+    assert len(rows) == 2 and f"{final['angle_error_equivalent_rad']:.3f}" in rows[0]
