@@ -1,5 +1,5 @@
 """A markdown table of ``ladder_state_sac.py --footprint --near-jump`` runs: the final validation of each run, then
-the mean over seeds (± the 95 % t half-width) per ``env.symmetric_target``, from the runs' JSON files alone.
+the mean over seeds (± the 95 % t half-width, from two seeds on) per ``env.symmetric_target``, from the runs' JSON files alone.
 
     python benchmarks/ladder_table.py results/symmetric-target-ladder/*.json
 
@@ -37,7 +37,8 @@ def table(runs: list[dict]) -> str:
         cells = [f"**{target}, mean of {len(chosen)}**", "", ""]
         for _, value in COLUMNS:
             summary = interval([value(last) for last in chosen])
-            cells.append(f"{summary['mean']:.3f} ± {summary['ci95_high'] - summary['mean']:.3f}")
+            half = summary["ci95_high"] - summary["mean"]
+            cells.append(f"{summary['mean']:.3f} ± {half:.3f}" if summary["n"] > 1 else f"{summary['mean']:.3f}")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
