@@ -11,7 +11,7 @@ Per episode (errors between the TCP and the grasp target at the episode's end, b
 threshold and at ``pose`` (20 mm and the angle threshold together); ``angle_error_equivalent_rad`` (to the
 nearest grasp the object's footprint symmetry makes equivalent: a box grasped the other way round is no error)
 and ``target_switch_margin_rad`` (how far the object's yaw is from one where the task's target jumps to another
-equivalent yaw; NaN where it never does); the final poses ``tcp_*`` and ``target_*`` (metres, quaternion
+equivalent yaw; NaN where it never does, and for every object under ``env.symmetric_target: nearest``); the final poses ``tcp_*`` and ``target_*`` (metres, quaternion
 x y z w), from which any other error can be computed again; given ``grasp`` (``evaluate.grasp``) also the
 manipulation outcome (``grasp_success`` ...).
 

@@ -101,14 +101,15 @@ def collect_snapshots(env: ReachEnv, specs: list[EpisodeSpec], poses: SnapshotPo
                       rng: np.random.Generator) -> SnapshotSet:
     """For each spec: place its object (``env.reset``), then set ``poses.frames_per_scene`` TCP poses
     between the target and home (nearer the target more often: the share of the way home is uniform
-    squared), turned and tilted as ``poses`` says, and render each. Poses out of the arm's reach are
+    squared), turned and tilted as ``poses`` says from the home target, and render each; a frame's label is the
+    target in force at its TCP (``env.symmetric_target``). Poses out of the arm's reach are
     skipped. Leaves ``env`` mid-scene: reset it before stepping."""
     images, tcp, target, objects = [], [], [], []
     home = np.asarray(env.cfg.home_tcp_xyz_m, dtype=np.float64)
     floor = env.robot.table_top_base_z_m + env.cfg.min_tcp_height_m
     for spec in sorted(specs, key=lambda spec: spec.object_id):  # one URDF load per object
         env.reset(options={"episode": spec})
-        target_position, target_rotation = env.target_position, Rotation.from_quat(env.task.home_target_quat_xyzw)
+        target_position, target_rotation = env.target_position, Rotation.from_quat(env.home_target_quat_xyzw)
         for _ in range(poses.frames_per_scene):
             share_home = rng.uniform() ** 2
             position = target_position + share_home * (home - target_position) + rng.normal(0.0, poses.position_noise_m, 3)
