@@ -33,7 +33,8 @@ from dqpipe.cli import add_scene_options, exit_status  # noqa: E402
 from dqpipe.env import ReachEnv  # noqa: E402
 from dqpipe.evaluate import run_episodes, summarize_reach  # noqa: E402
 from dqpipe.profile import params_with  # noqa: E402
-from dqpipe.task import CONTINUOUS, NEAR_TARGET_JUMP_RAD, episode_list, tcp_yaw, turned_to_switch_margin  # noqa: E402
+from dqpipe.task import (  # noqa: E402
+    CONTINUOUS, NEAR_TARGET_JUMP_RAD, episode_list, target_switch_margin, tcp_yaw, turned_to_switch_margin)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -80,23 +81,20 @@ class FootprintState(gym.ObservationWrapper):
         return {**{k: v for k, v in observation.items() if k != "target"}, "footprint": features}
 
 
-def home_target_margins(params, objects, specs, scene_dir, objects_manifest) -> tuple[np.ndarray, list]:
-    """Under ``env.symmetric_target: home``, whatever the run's (resets only): each episode's
+def home_target_margins(env, specs, seed) -> tuple[np.ndarray, list]:
+    """From ``env``'s home targets, whatever its ``env.symmetric_target`` (resets only): each episode's
     ``target_switch_margin`` (radians; NaN where the target never jumps), and each n-fold episode turned until its
-    object is within ``NEAR_TARGET_JUMP_RAD`` of a jump (a uniform margin drawn from ``evaluate.episode_seed``)."""
-    home = dataclasses.replace(params, env=dataclasses.replace(params.env, symmetric_target="home"))
-    env = ReachEnv(object_ids=objects, params=home, observation="state", scene_dir=scene_dir,
-                   objects_manifest=objects_manifest)
-    rng = np.random.default_rng(params.evaluate.episode_seed)
+    object is within ``NEAR_TARGET_JUMP_RAD`` of a jump (a uniform margin drawn from ``seed``)."""
+    env = env.unwrapped
+    rng = np.random.default_rng(seed)
     margins, near_jump_specs = [], []
     for spec in specs:
         env.reset(options={"episode": spec})
-        margins.append(env.task.target_switch_margin())
         symmetry = env.catalogue[spec.object_id].symmetry
+        margins.append(target_switch_margin(env.home_target_quat_xyzw, symmetry, env.task.reference_yaw_rad))
         if symmetry in (2, 4):
             near_jump_specs.append(turned_to_switch_margin(spec, env.home_target_quat_xyzw, symmetry, env.task.reference_yaw_rad,
                                                            rng.uniform(0.0, NEAR_TARGET_JUMP_RAD)))
-    env.close()
     return np.asarray(margins), near_jump_specs
 
 
@@ -200,7 +198,7 @@ def main() -> None:
         env, eval_env = FootprintState(env), FootprintState(eval_env)
     specs = episode_list(params.evaluate.episode_seed, params.evaluate.episodes, objects,
                          params.scene.spawn_center_xy_m, params.scene.spawn_half_extent_m)
-    margins, near_jump_specs = home_target_margins(params, objects, specs, **scene)
+    margins, near_jump_specs = home_target_margins(eval_env, specs, params.evaluate.episode_seed)
     near_jump = margins < NEAR_TARGET_JUMP_RAD  # NaN: never near
     model = SAC("MultiInputPolicy", env, seed=args.seed, learning_starts=args.learning_starts,
                 batch_size=params.sac.batch_size, gamma=params.sac.gamma, learning_rate=params.sac.learning_rate,

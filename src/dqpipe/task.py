@@ -250,10 +250,10 @@ def turned_to_switch_margin(spec: EpisodeSpec, target_quat_xyzw, symmetry: int, 
     the same object and place, its target on the same side of the jump (benchmarks probe policies there)."""
     if symmetry not in (2, 4):
         raise ValueError(f"symmetry {symmetry}: only an n-fold footprint's target jumps")
-    offset = wrap_angle(tcp_yaw(target_quat_xyzw) - reference_yaw_rad)
-    margin = np.pi / symmetry - abs(offset)
-    # Turning the object turns its target with it until the jump: |offset| grows by the turn towards its side.
-    side = 1.0 if offset >= 0 else -1.0
+    margin = target_switch_margin(target_quat_xyzw, symmetry, reference_yaw_rad)
+    # Turning the object turns its target with it until the jump: the margin shrinks by a turn away from the
+    # home yaw, on the side the target already lies.
+    side = 1.0 if wrap_angle(tcp_yaw(target_quat_xyzw) - reference_yaw_rad) >= 0 else -1.0
     return dataclasses.replace(spec, yaw_rad=wrap_angle(spec.yaw_rad + side * (margin - margin_rad)))
 
 
