@@ -230,13 +230,7 @@ stages:
       - env
       - reward_params
       - sac.device
-      # evaluate, but for evaluate.workers (how many episodes run at once does not change a result)
-      - evaluate.episodes
-      - evaluate.episode_seed
-      - evaluate.success_thresholds_m
-      - evaluate.success_threshold_rad
-      - evaluate.blind_episodes
-      - evaluate.grasp
+      - evaluate
     outs:
       - metrics/eval_per_object.json:
           cache: false

@@ -1,9 +1,9 @@
 """The evaluate stage with one worker process and with several: wall time, and whether the rows are the same (JSON).
 
-Every evaluation episode runs in an env of its own, so ``evaluate.workers`` processes can run them at once
+Every evaluation episode runs in an env of its own, so ``workers`` processes can run them at once
 (``dqpipe.workers.job_executor``). This evaluates one agent (``--model``, or an untrained agent of the
 params, saved to a temporary folder: its weights do not change what an episode costs, only where it ends)
-``--rounds`` times with ``evaluate.workers: 1`` and ``--workers``, alternating, on the same episodes, and
+``--rounds`` times with ``workers: 1`` and ``--workers``, alternating, on the same episodes, and
 reports each one's median wall time and their ratio, and whether every row of every round was the same. Run from
 the repository root after ``dvc repro scene``:
     python benchmarks/evaluation_workers.py [--workers N] [--rounds R] [--model PATH] [--set KEY=VALUE ...]
@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--workers", type=int, default=2, help="the other setting of evaluate.workers (0: one per CPU)")
+    parser.add_argument("--workers", type=int, default=2, help="the other setting of workers (0: one per CPU)")
     parser.add_argument("--rounds", type=int, default=3, help="evaluations per setting, alternating")
     parser.add_argument("--model", type=Path, help="a saved agent (default: an untrained one of the params)")
     add_scene_options(parser, ROOT, "evaluate.episodes=5")
@@ -53,7 +53,7 @@ def main() -> None:
         rows_seen = []
         for _ in range(args.rounds):
             for name, workers in settings.items():
-                run_params = dataclasses.replace(params, evaluate=dataclasses.replace(params.evaluate, workers=workers))
+                run_params = dataclasses.replace(params, workers=workers)
                 started = time.perf_counter()
                 with contextlib.redirect_stdout(sys.stderr):  # the stage's progress lines: stdout is this JSON's
                     _, _, rows = evaluate_agent(run_params, model, scene_dir=args.scene_dir,

@@ -172,6 +172,24 @@ def test_evaluation_workers_prints_json_with_both_worker_counts_on_the_same_rows
     assert all(len(seconds) == 1 and seconds[0] > 0 for seconds in report["seconds"].values())
 
 
+def test_bench_snapshots_prints_json_with_the_same_frames_for_one_and_two_workers(scene_assets):
+    """Three posed scenes of the test scene, rendered by one worker and by two: the JSON alone on stdout, the
+    same frames in both."""
+    objects = ",".join(scene_assets.object_ids)
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "bench_snapshots.py"), "--scenes", "3", "--rounds", "1",
+         "--scenes-per-chunk", "1",
+         "--scene-dir", str(scene_assets.scene_dir), "--objects-manifest", str(scene_assets.objects_manifest),
+         "--set", f"objects.pretrain={scene_assets.object_ids[0]}", f"objects.train=[{objects}]", "objects.held_out=[]",
+         "scene.camera_resolution=24", "sac.aux_snapshot_frames=2"],
+        capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert result.returncode == 0, result.stderr[-2000:]
+    report = json.loads(result.stdout)
+    assert report["scenes"] == 3 and 1 <= report["frames"] <= 6 and report["scenes_per_chunk"] == 1
+    assert report["workers"] == {"one": 1, "several": 2} and report["frames_identical"] is True
+    assert all(len(seconds) == 1 and seconds[0] > 0 for seconds in report["seconds"].values())
+
+
 def test_the_state_ladder_on_the_footprint_splits_its_validation_by_the_home_target_s_jumps(scene_assets, tmp_path):
     """``ladder_state_sac.py --footprint``: SAC on the state the cameras show (the footprint up to its symmetry, no
     target pose), here with the nearest symmetric target, validated near a jump of the home target and elsewhere."""

@@ -113,3 +113,18 @@ def test_a_params_file_from_before_evaluate_grasp_means_the_grasp_it_ran():
     del data["evaluate"]["grasp"]
     assert params_from_dict(data).evaluate.grasp == GRASP_BEFORE_PARAMS
     assert load_params(ROOT / "params.yaml").evaluate.grasp == GRASP_BEFORE_PARAMS
+
+
+def test_the_worker_count_is_a_top_level_param_and_the_old_place_says_where_it_went():
+    """``workers`` counts the evaluation's episode processes and the training's posed-scene processes, so it left
+    the evaluate section; a params file that still has it there gets one line naming the move."""
+    assert params_from_dict(with_change("workers", 3)).workers == 3
+    data = copy.deepcopy(BASE)
+    del data["workers"]
+    assert params_from_dict(data).workers == 0  # a params file from before it: one per CPU, as then
+    data["evaluate"]["workers"] = 2
+    with pytest.raises(ConfigError, match=r"evaluate.workers is now the top-level workers.*move it") as info:
+        params_from_dict(data)
+    assert "\n" not in str(info.value)
+    with pytest.raises(ConfigError, match=r"workers=-1 must be >= 0"):
+        params_from_dict(with_change("workers", -1))

@@ -80,17 +80,16 @@ def test_editing_the_report_retrains_nothing():
             assert not covered(module, deps), (name, module.name)
 
 
-def test_evaluate_depends_on_every_evaluate_param_but_its_worker_count():
-    """The evaluate stage lists the evaluate section key by key, to leave out ``evaluate.workers`` (how many episodes
-    run at once changes no result): a key added to the section must be added there too."""
-    import dataclasses
-
-    from dqpipe.config import EvaluateParams
-
-    params = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]["evaluate"]["params"]
-    listed = {name.removeprefix("evaluate.") for name in params if isinstance(name, str) and name.startswith("evaluate.")}
-    assert "evaluate" not in params
-    assert listed == {field.name for field in dataclasses.fields(EvaluateParams)} - {"workers"}
+def test_no_stage_depends_on_the_worker_count():
+    """``workers`` (how many processes run the evaluation's episodes and the posed scenes) changes no result, so no
+    stage lists it, and a stage that lists a whole section cannot reach it (it is a top-level key). The evaluate
+    stage depends on the whole evaluate section (.ci/shortened-pipeline checks ``dvc status`` after a change of
+    ``workers``, for real)."""
+    stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
+    for name, stage in stages.items():
+        listed = [entry for entry in stage.get("params", []) if isinstance(entry, str)]
+        assert not any(entry == "workers" or entry.startswith("workers.") for entry in listed), name
+    assert "evaluate" in stages["evaluate"]["params"]
 
 
 def test_bytecode_is_not_an_input():

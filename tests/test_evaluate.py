@@ -33,7 +33,7 @@ def tiny_model(small_params, scene_assets, tmp_path_factory):
         env=dataclasses.replace(p.env, max_steps=6),
         sac=dataclasses.replace(p.sac, batch_size=8, buffer_size=200, learning_starts=12, torch_threads=1),
         finetune=dataclasses.replace(p.finetune, steps=24, eval_every=24, eval_episodes=2),
-        evaluate=dataclasses.replace(p.evaluate, episodes=4, workers=1),
+        evaluate=dataclasses.replace(p.evaluate, episodes=4), workers=1,
         objects=dataclasses.replace(p.objects, held_out=()),
     )
     root = tmp_path_factory.mktemp("evaluate")
@@ -122,7 +122,7 @@ def test_each_evaluation_episode_is_the_episode_run_alone(tiny_model, scene_asse
 
 
 def test_evaluation_rows_depend_on_neither_the_worker_count_nor_torch_s_threads(tiny_model, scene_assets):
-    """Each episode runs in an env of its own, so ``evaluate.workers`` processes run them at once: the rows (and so
+    """Each episode runs in an env of its own, so ``workers`` processes run them at once: the rows (and so
     every figure) are those of one worker. Regression: the agent acted with torch's thread count, by default the
     machine's cores, and its actions, so its rows, differed in the last bits between thread counts."""
     import torch
@@ -135,7 +135,7 @@ def test_evaluation_rows_depend_on_neither_the_worker_count_nor_torch_s_threads(
     try:
         for torch_threads, workers in ((2, 1), (1, 1), (1, 2)):
             torch.set_num_threads(torch_threads)
-            run = dataclasses.replace(params, evaluate=dataclasses.replace(params.evaluate, workers=workers))
+            run = dataclasses.replace(params, workers=workers)
             metrics, per_object, rows = evaluate_agent(run, model, scene_dir=scene_assets.scene_dir,
                                                        objects_manifest=scene_assets.objects_manifest)
             assert torch.get_num_threads() == torch_threads  # the evaluation leaves the caller's threads alone
@@ -155,7 +155,7 @@ def test_ctrl_c_during_an_evaluation_in_workers_gives_one_line_and_leaves_no_pro
     params, model = tiny_model
     params_file = tmp_path / "params.yaml"
     params_file.write_text(json.dumps(dataclasses.asdict(
-        dataclasses.replace(params, evaluate=dataclasses.replace(params.evaluate, workers=2)))))
+        dataclasses.replace(params, workers=2))))
     root = Path(__file__).resolve().parents[1]
     stage = subprocess.Popen(
         [sys.executable, str(root / "stages" / "evaluate.py"), "--params", str(params_file), "--model", str(model),

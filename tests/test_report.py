@@ -398,6 +398,7 @@ def test_aggregate_groups_runs_by_configuration_never_averaging_two(tmp_path):
     _set_params(dirs[1], sac__gamma=0.95)  # ... and one of them with another discount
     _set_params(dirs[3], assets__ycb_base_url="file:///elsewhere", sac__torch_threads=2,  # where from, how fast:
                 evaluate__workers=4)                                                     # the same config
+    _set_params(dirs[4], workers=3)  # where the worker count lives now (evaluate.workers above: older runs)
     for d in dirs:  # one commit, but for the last run: other code, never averaged with the rest
         (d / "git-revision").write_text(("b" if d == dirs[5] else "a") * 40 + "\n")
     runs = [load_run(d) for d in dirs]

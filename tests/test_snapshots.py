@@ -4,6 +4,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+import torch
 from scipy.spatial.transform import Rotation
 
 from dqpipe.env import ReachEnv, pose_features
@@ -72,6 +73,34 @@ def test_with_the_nearest_symmetric_target_each_frame_is_labelled_with_the_grasp
         turned += from_home > np.pi / 2
     assert 0 < turned < len(snapshots)
     env.close()
+
+
+def test_posed_scenes_are_the_same_bytes_for_any_number_of_worker_processes(small_params, scene_assets):
+    """The pose draws are drawn before any rendering and each chunk of scenes renders in a fresh env, so 2 workers
+    (chunks at once, in processes of their own) give the set of 1 (the chunks one after the other, here), in the
+    scenes' order: the frames, labels and object indices, byte for byte."""
+    from dqpipe.learn import snapshots
+
+    ids = scene_assets.object_ids
+    specs = episode_list(11, 7, ids, small_params.scene.spawn_center_xy_m, small_params.scene.spawn_half_extent_m)
+    poses = SnapshotPoses(frames_per_scene=2, yaw_offset_rad=1.0, position_noise_m=0.01, tilt_rad=0.05)
+    scene = snapshots.SnapshotScene(small_params, tuple(ids), scene_assets.scene_dir, scene_assets.objects_manifest)
+    one, two = (snapshots.collect_snapshots_in_workers(scene, specs, poses, np.random.default_rng(4), workers,
+                                                       scenes_per_chunk=2)  # 4 chunks, shared between the workers
+                for workers in (1, 2))
+    assert len(one) == len(two) >= 12 and set(one.object_index) == {0, 1}
+    for field in ("images", "tcp", "target"):
+        assert torch.equal(getattr(two, field), getattr(one, field)), field
+    assert np.array_equal(two.object_index, one.object_index)
+    rendered = [ids[i] for i in one.object_index]
+    assert rendered == sorted(rendered)  # by object id, as the draws are
+    assert two.images.is_contiguous(memory_format=torch.channels_last)  # the encoder's memory order
+    # The first chunk is what one env gives for its scenes.
+    env = ReachEnv(params=small_params, object_ids=ids, scene_dir=scene_assets.scene_dir,
+                   objects_manifest=scene_assets.objects_manifest)
+    first = snapshots.render_scenes(env, snapshots.draw_scene_poses(specs, poses, np.random.default_rng(4))[:2])
+    env.close()
+    assert np.array_equal(first["images"], one.images[:len(first["tcp"])].permute(0, 2, 3, 1).numpy())
 
 
 def test_snapshots_need_an_aux_head(base_params):

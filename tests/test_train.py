@@ -33,6 +33,7 @@ def tiny_params(small_params):
         pretrain=dataclasses.replace(p.pretrain, steps=48, eval_every=24, eval_episodes=2),
         finetune=dataclasses.replace(p.finetune, steps=24, eval_every=24, eval_episodes=2, keep_replay_buffer=True,
                                      warmup_steps=8),
+        workers=1,  # posed scenes in this process (tests/test_snapshots.py renders them in worker processes)
     )
 
 

@@ -252,9 +252,6 @@ class EvaluateParams:
     blind_episodes: int = dataclasses.field(metadata=_check(_positive))
     """Training-distribution episodes (not the evaluation list) the blind baseline's fixed pose is fitted to."""
     grasp: GraspParams = GRASP_BEFORE_PARAMS
-    workers: int = dataclasses.field(default=0, metadata=_check(_non_negative))
-    """Processes running evaluation episodes at once (0: one per CPU). Every episode runs in an env of its own, so
-    the results do not depend on it (not a DVC dependency; params files from before it mean 0)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -274,6 +271,10 @@ class Params:
     pretrain: PretrainParams
     finetune: FinetuneParams
     evaluate: EvaluateParams
+    workers: int = dataclasses.field(default=0, metadata=_check(_non_negative))
+    """Processes at once (0: one per CPU) for the work whose results do not depend on how it is split: the
+    evaluation's episodes (each in an env of its own) and a training stage's posed scenes (each rendered alone).
+    Not a DVC dependency; params files from before it mean 0."""
 
 
 def _type_name(tp: Any) -> str:
@@ -362,6 +363,9 @@ def params_section(cls: type, data: dict, where: str):
 
 def params_from_dict(data: dict) -> Params:
     """Validate a parsed ``params.yaml`` mapping. Raises ConfigError on the first problem."""
+    if isinstance(data, dict) and isinstance(data.get("evaluate"), dict) and "workers" in data["evaluate"]:
+        raise ConfigError("evaluate.workers is now the top-level workers (it counts the training's posed-scene "
+                          "processes too): move it out of the evaluate section")
     params = _build(Params, data, "")
     _check_objects(params.objects)
     _check_evaluate(params.evaluate)

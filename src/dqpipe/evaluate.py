@@ -16,7 +16,7 @@ x y z w), from which any other error can be computed again; given ``grasp`` (``e
 manipulation outcome (``grasp_success`` ...).
 
 Every evaluation episode runs in an env of its own, so a row depends on its policy and spec alone and the
-episodes can run in any order, in ``evaluate.workers`` processes at once (:class:`EpisodeJob`,
+episodes can run in any order, in ``workers`` processes at once (:class:`EpisodeJob`,
 :class:`EpisodeRunner`, :mod:`dqpipe.workers`): the rows are the same for any number of workers.
 """
 
@@ -324,7 +324,7 @@ def evaluate_agent(params, model_path, *, scene_dir, objects_manifest) -> tuple[
     ``do_nothing`` (stays at home); ``blind`` (drives to the best fixed pose of a separate sample of
     ``evaluate.blind_episodes`` training-distribution episodes, never looking); and, on the training
     objects, ``shuffled_images`` (the agent fed episode i+1's images in episode i, its TCP input untouched:
-    an agent that uses its cameras gets clearly worse). Each episode in an env of its own, ``evaluate.workers``
+    an agent that uses its cameras gets clearly worse). Each episode in an env of its own, ``workers``
     at once.
 
     Returns ``(metrics, per_object, rows)``: ``metrics`` is ``eval.json``'s content (agent figures at the
@@ -357,7 +357,7 @@ def evaluate_agent(params, model_path, *, scene_dir, objects_manifest) -> tuple[
 
     jobs = sum(len(split_specs) for split_specs in specs.values()) * 4 + len(specs["train"])
     futures: dict[tuple[str, str], list[concurrent.futures.Future]] = {}
-    workers = worker_count(params.evaluate.workers, jobs)
+    workers = worker_count(params.workers, jobs)
     progress = EpisodeCount(jobs, f"evaluate: {{done}}/{jobs} episodes ({workers} at a time), {{minutes:.1f}} min")
     with job_executor(runner, workers, preload=WORKER_PRELOAD) as submit_job:
 

@@ -15,17 +15,20 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import torch as th
 from scipy.spatial.transform import Rotation
 
+from dqpipe.config import Params
 from dqpipe.env import ReachEnv, pose_features
 from dqpipe.errors import ConfigError
 from dqpipe.learn.buffer import gather_shifted
 from dqpipe.learn.policy import IMAGES_KEY
 from dqpipe.task import EpisodeSpec
+from dqpipe.workers import job_executor, worker_count
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,36 +100,123 @@ class SnapshotSet:
                 "target": self.target[index]}
 
 
-def collect_snapshots(env: ReachEnv, specs: list[EpisodeSpec], poses: SnapshotPoses,
-                      rng: np.random.Generator) -> SnapshotSet:
-    """For each spec: place its object (``env.reset``), then set ``poses.frames_per_scene`` TCP poses
-    between the target and home (nearer the target more often: the share of the way home is uniform
-    squared), turned and tilted as ``poses`` says from the home target, and render each; a frame's label is the
-    target in force at its TCP (``env.symmetric_target``). Poses out of the arm's reach are
-    skipped. Leaves ``env`` mid-scene: reset it before stepping."""
-    images, tcp, target, objects = [], [], [], []
+ScenePoses = tuple[EpisodeSpec, np.ndarray]
+"""One scene to render: its episode and its frames' pose draws, float64 (frames, 8): the share of the way home, the
+position noise (3, m), the yaw offset (rad) and the tilt rotation vector (3, rad)."""
+
+
+def draw_scene_poses(specs: Sequence[EpisodeSpec], poses: SnapshotPoses, rng: np.random.Generator) -> list[ScenePoses]:
+    """Every scene's pose draws from ``rng``, in rendering order (by object: one URDF load per object), drawn before
+    any rendering so that a scene's frames do not depend on which process renders it or what it rendered before."""
+    scenes = []
+    for spec in sorted(specs, key=lambda spec: spec.object_id):
+        draws = np.empty((poses.frames_per_scene, 8))
+        for frame in draws:
+            frame[0] = rng.uniform() ** 2  # nearer the target more often
+            frame[1:4] = rng.normal(0.0, poses.position_noise_m, 3)
+            frame[4] = rng.uniform(-poses.yaw_offset_rad, poses.yaw_offset_rad)
+            frame[5:8] = rng.normal(0.0, poses.tilt_rad, 3)
+        scenes.append((spec, draws))
+    return scenes
+
+
+def render_scenes(env: ReachEnv, scenes: Sequence[ScenePoses]) -> dict[str, np.ndarray]:
+    """The frames of ``scenes`` in ``env``: for each, place its object (``env.reset``), set each drawn TCP pose by IK
+    (position between the target and home, turned about the base's vertical and tilted from the home target) and
+    render it; a frame's label is the target in force at its TCP (``env.symmetric_target``). Poses out of the arm's
+    reach are skipped. Returns uint8 ``images`` (N, H, W, 6), channels last; float32 ``tcp`` and ``target`` (N, 9)
+    pose features; int ``object_index`` (N,) into ``env.object_ids``. Leaves ``env`` mid-scene: reset it before
+    stepping."""
     home = np.asarray(env.cfg.home_tcp_xyz_m, dtype=np.float64)
     floor = env.robot.table_top_base_z_m + env.cfg.min_tcp_height_m
-    for spec in sorted(specs, key=lambda spec: spec.object_id):  # one URDF load per object
+    images, tcp, target, objects = None, [], [], []
+    for spec, draws in scenes:
         env.reset(options={"episode": spec})
         target_position, target_rotation = env.target_position, Rotation.from_quat(env.home_target_quat_xyzw)
-        for _ in range(poses.frames_per_scene):
-            share_home = rng.uniform() ** 2
-            position = target_position + share_home * (home - target_position) + rng.normal(0.0, poses.position_noise_m, 3)
+        for share_home, *rest in draws:
+            noise, yaw_offset, tilt = np.asarray(rest[:3]), rest[3], np.asarray(rest[4:])
+            position = target_position + share_home * (home - target_position) + noise
             position[2] = max(position[2], floor)
-            yaw = Rotation.from_rotvec([0.0, 0.0, rng.uniform(-poses.yaw_offset_rad, poses.yaw_offset_rad)])
-            rotation = Rotation.from_rotvec(rng.normal(0.0, poses.tilt_rad, 3)) * yaw * target_rotation
+            yaw = Rotation.from_rotvec([0.0, 0.0, yaw_offset])
+            rotation = Rotation.from_rotvec(tilt) * yaw * target_rotation
             q = env.arm.inverse(position, rotation.as_quat(), env.robot.home_q)
             if q is None:
                 continue
             env.arm.reset_joints(q)
             tcp_position, tcp_quat = env.robot.tcp_pose()
-            images.append(env.robot.images())
+            frame = env.robot.images()
+            if images is None:  # every frame of the scenes, written once in the encoder's memory order
+                images = np.empty((sum(len(d) for _, d in scenes), *frame.shape[1:], frame.shape[0]), np.uint8)
+            images[len(tcp)] = frame.transpose(1, 2, 0)
             tcp.append(pose_features(tcp_position, tcp_quat))
             target.append(pose_features(target_position, env.task.target_quat_for(tcp_quat)))
             objects.append(env.object_ids.index(spec.object_id))
-    if not images:
+    return {"images": images[:len(tcp)] if images is not None else None, "tcp": np.asarray(tcp, np.float32),
+            "target": np.asarray(target, np.float32), "object_index": np.asarray(objects, int)}
+
+
+def _snapshot_set(parts: Sequence[dict[str, np.ndarray]]) -> SnapshotSet:
+    parts = [part for part in parts if len(part["tcp"])]
+    if not parts:
         raise ConfigError("no snapshot pose was within the arm's reach: check sac.aux_snapshot_* and env.home_tcp_xyz_m")
-    channels_last = np.ascontiguousarray(np.stack(images).transpose(0, 2, 3, 1))
-    return SnapshotSet(th.from_numpy(channels_last).permute(0, 3, 1, 2), th.as_tensor(np.stack(tcp)),
-                       th.as_tensor(np.stack(target)), np.asarray(objects))
+    joined = {key: parts[0][key] if len(parts) == 1 else np.concatenate([part[key] for part in parts])
+              for key in parts[0]}
+    return SnapshotSet(th.from_numpy(joined["images"]).permute(0, 3, 1, 2), th.from_numpy(joined["tcp"]),
+                       th.from_numpy(joined["target"]), joined["object_index"])
+
+
+def collect_snapshots(env: ReachEnv, specs: Sequence[EpisodeSpec], poses: SnapshotPoses,
+                      rng: np.random.Generator) -> SnapshotSet:
+    """For each spec: place its object, then set ``poses.frames_per_scene`` TCP poses between the target and home
+    (nearer the target more often: the share of the way home is uniform squared), turned and tilted as ``poses``
+    says from the home target, and render each (:func:`render_scenes`), in ``env``, in this process."""
+    return _snapshot_set([render_scenes(env, draw_scene_poses(specs, poses, rng))])
+
+
+@dataclasses.dataclass(frozen=True)
+class SnapshotScene:
+    """What a process needs to render posed scenes of ``object_ids`` (picklable: a worker builds its env from it)."""
+
+    params: Params
+    object_ids: tuple[str, ...]
+    scene_dir: Path
+    objects_manifest: Path
+
+    def make_env(self) -> ReachEnv:
+        return ReachEnv(params=self.params, object_ids=list(self.object_ids), scene_dir=self.scene_dir,
+                        objects_manifest=self.objects_manifest)
+
+
+class SnapshotRenderer:
+    """``render_scenes`` of a chunk of scenes in a fresh env of this process."""
+
+    def __init__(self, scene: SnapshotScene) -> None:
+        self.scene = scene
+
+    def __call__(self, scenes: Sequence[ScenePoses]) -> dict[str, np.ndarray]:
+        env = self.scene.make_env()  # ~0.05 s: the objects load at their first scene
+        try:
+            return render_scenes(env, scenes)
+        finally:
+            env.close()
+
+
+WORKER_PRELOAD = ("dqpipe.learn.snapshots",)
+SCENES_PER_CHUNK = 100
+"""Scenes rendered in one fresh env. Fixed, so that the frames do not depend on the worker count: PyBullet renders a
+scene now and then a pixel apart (by one grey level) after another history of the env (an object moved there
+rather than loaded, other objects loaded before), though every pose it reports is the same."""
+
+
+def collect_snapshots_in_workers(scene: SnapshotScene, specs: Sequence[EpisodeSpec], poses: SnapshotPoses,
+                                 rng: np.random.Generator, workers: int,
+                                 scenes_per_chunk: int = SCENES_PER_CHUNK) -> SnapshotSet:
+    """The posed scenes of :func:`collect_snapshots`, rendered by ``workers`` processes at once (0: one per CPU; 1: in
+    this process) in chunks of ``scenes_per_chunk`` consecutive scenes, each chunk in a fresh env. The pose draws
+    are all drawn here first, so the set is the same, byte for byte, for any number of workers (not for another
+    chunk size)."""
+    scenes = draw_scene_poses(specs, poses, rng)
+    chunks = [scenes[start:start + scenes_per_chunk] for start in range(0, len(scenes), scenes_per_chunk)]
+    with job_executor(SnapshotRenderer(scene), worker_count(workers, len(chunks)), preload=WORKER_PRELOAD) as submit:
+        futures = [submit(chunk) for chunk in chunks]
+        return _snapshot_set([future.result() for future in futures])

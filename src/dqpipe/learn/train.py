@@ -69,7 +69,7 @@ from dqpipe.learn.agent import make_agent
 from dqpipe.learn.checkpoint import latest_checkpoint
 from dqpipe.learn.compute import describe
 from dqpipe.learn.pace import pace_text
-from dqpipe.learn.snapshots import SnapshotPoses, SnapshotSet, collect_snapshots
+from dqpipe.learn.snapshots import SnapshotPoses, SnapshotScene, SnapshotSet, collect_snapshots_in_workers
 from dqpipe.task import episode_list
 
 STAGES = ("pretrain", "finetune")
@@ -359,7 +359,7 @@ class TrainingRun:
 
     def _collect_snapshots(self, cached: SnapshotSet | None) -> SnapshotSet:
         """The stage's posed scenes for the aux head (``sac.aux_snapshots``), drawn from the run's seed and the
-        stage (the same frames again on a resume), with the validation env (every validation resets it);
+        stage (the same frames again on a resume), rendered by ``workers`` processes (the same frames for any number);
         ``cached``: the same scenes, saved by an earlier session of this run."""
         sac, scene = self.params.sac, self.params.scene
         started = time.perf_counter()
@@ -367,7 +367,9 @@ class TrainingRun:
         if snapshots is None:
             seed = int(np.random.SeedSequence([self.params.seed, SNAPSHOT_STREAM, STAGES.index(self.stage)]).generate_state(1)[0])
             specs = episode_list(seed, sac.aux_snapshots, self.object_ids, scene.spawn_center_xy_m, scene.spawn_half_extent_m)
-            snapshots = collect_snapshots(self.validation_env, specs, SnapshotPoses.from_sac(sac), np.random.default_rng(seed))
+            scene_of_stage = SnapshotScene(self.params, tuple(self.object_ids), self.scene_dir, self.objects_manifest)
+            snapshots = collect_snapshots_in_workers(scene_of_stage, specs, SnapshotPoses.from_sac(sac),
+                                                     np.random.default_rng(seed), self.params.workers)
             snapshots.save(self.snapshot_cache, self.fingerprint)
         self.snapshot_seconds = time.perf_counter() - started
         source = "rendered" if cached is None else f"read from {self.snapshot_cache}"

@@ -18,8 +18,9 @@ from dqpipe.report.inputs import RunMetrics
 
 COMPARED_KEYS = ("reward", "seed")
 """The params a group's runs may differ in: the comparison and its repetitions."""
-IGNORED_PREFIXES = ("assets.", "sac.torch_threads", "sac.device", "evaluate.workers")
-"""Params that say where inputs come from or how many threads and processes compute: never what is learned."""
+IGNORED_PREFIXES = ("assets.", "sac.torch_threads", "sac.device", "workers", "evaluate.workers")
+"""Params that say where inputs come from or how many threads and processes compute: never what is learned
+(``evaluate.workers``: where older runs' params had the worker count)."""
 
 
 def flatten_params(params: Mapping, prefix: str = "") -> dict[str, object]:
