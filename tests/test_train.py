@@ -4,6 +4,7 @@ import csv
 import dataclasses
 import json
 import math
+import os
 import shutil
 import signal
 import subprocess
@@ -200,6 +201,49 @@ sys.exit(exit_status(lambda: TrainingRun(params, "pretrain", RunPaths(Path({str(
     assert summary["steps"] >= 400 and summary["resumed_from_step"] == stopped_at
     logged = [int(row["step"]) for row in csv.DictReader((tmp_path / "metrics" / "episodes.csv").open())]
     assert logged == sorted(set(logged)) and logged[-1] >= 400
+
+
+def _group_processes(group: int) -> list[int]:
+    """The pids of the live processes of process group ``group`` (from /proc)."""
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == group and fields[0] != "Z":
+            pids.append(int(stat.parent.name))
+    return pids
+
+
+@pytest.mark.slow
+def test_ctrl_c_while_worker_processes_render_the_posed_scenes_stops_the_stage_in_one_line(tiny_params, scene_assets,
+                                                                                          tmp_path):
+    """A Ctrl-C reaches the whole process group: the workers rendering the posed scenes end at once, and the stage,
+    before its first step, exits 130 with one line saying so, leaving no process. Regression: the training's
+    stop handler kept the stage waiting on the ended workers, and it died of a BrokenProcessPool traceback."""
+    sac = dataclasses.replace(tiny_params.sac, encoder="aux_only", aux_snapshots=4000, aux_snapshot_frames=2)
+    params_file = tmp_path / "params.yaml"
+    params_file.write_text(json.dumps(dataclasses.asdict(dataclasses.replace(tiny_params, sac=sac, workers=2))))
+    stage = subprocess.Popen(
+        [sys.executable, str(Path(__file__).resolve().parents[1] / "stages" / "pretrain.py"), "--params", str(params_file),
+         "--scene-dir", str(scene_assets.scene_dir), "--objects-manifest", str(scene_assets.objects_manifest),
+         "--run-dir", str(tmp_path / "run"), "--metrics-dir", str(tmp_path / "metrics")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # as in a terminal, not a background job
+    deadline = time.monotonic() + 120
+    while len(_group_processes(stage.pid)) < 4 and stage.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.1)  # the stage, the fork server and its two workers
+    time.sleep(1.0)
+    os.killpg(stage.pid, signal.SIGINT)
+    out, err = stage.communicate(timeout=120)
+    assert stage.returncode == 130, err[-2000:]
+    lines = [line for line in err.splitlines() if not line.startswith("pybullet build time")]
+    assert lines == ["stopped: pretrain stopped by SIGINT while rendering its posed scenes, before its first step: "
+                     "re-run the stage to start it"], err[-2000:]
+    assert not (tmp_path / "run").exists() and not (tmp_path / "metrics").exists()
+    time.sleep(0.5)
+    assert _group_processes(stage.pid) == []  # no worker, no fork server
 
 
 def _parameters(model) -> dict:
