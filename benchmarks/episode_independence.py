@@ -4,17 +4,20 @@ The evaluation runs each policy's episode list in one env, in order. An episode'
 joints, the gripper and the object back exactly (the joint states after a reset are equal), but PyBullet
 keeps more than the joint states between steps (its contact and solver caches), so the physics after a
 reset may differ in the last bits from that of a fresh env. This runs the first ``--episodes`` evaluation
-episodes of the training objects with the scripted oracle, grasp included, once in one env in order (as
+episodes of the training objects with the scripted oracle (or ``--policy random``: uniform actions, a function of
+the episode's draw and the step, so the same in either env), grasp included, once in one env in order (as
 the evaluate stage did until it ran each episode in an env of its own: ``dqpipe.evaluate.run_episode_alone``)
 and once each in a fresh env, and reports how far the two differ. Run from the repository root after
 ``dvc repro scene``:
-    python benchmarks/episode_independence.py [--episodes N] [--no-grasp] [--set KEY=VALUE ...]
+    python benchmarks/episode_independence.py [--episodes N] [--no-grasp] [--policy oracle|random] [--set KEY=VALUE ...]
 """
 
 import argparse
 import json
 import time
 from pathlib import Path
+
+import numpy as np
 
 from dqpipe.cli import add_scene_options, exit_status
 from dqpipe.env import ReachEnv
@@ -25,6 +28,14 @@ ROOT = Path(__file__).resolve().parents[1]
 COMPARED = ("linear_error_m", "angle_error_rad", "return", "grasp_lift_m", "grasp_success")
 
 
+def random_policy(observation, env) -> np.ndarray:
+    """Uniform actions in [-1, 1] drawn from the episode's object position and the step: the same in any env."""
+    task = env.unwrapped.task
+    x, y = task.episode.position_xy_m
+    rng = np.random.default_rng([int(abs(x) * 1e9), int(abs(y) * 1e9), task.steps])
+    return rng.uniform(-1.0, 1.0, env.action_space.shape).astype(np.float32)
+
+
 def rate(rows: list[dict]) -> float:
     return round(sum(bool(r["grasp_success"]) for r in rows) / len(rows), 4)
 
@@ -33,6 +44,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--no-grasp", action="store_true", help="reach episodes alone, no grasp after them")
+    parser.add_argument("--policy", choices=("oracle", "random"), default="oracle")
     add_scene_options(parser, ROOT, "env.max_steps=10")
     args = parser.parse_args()
     params = params_with(args.params, args.assignments)
@@ -43,16 +55,17 @@ def main() -> None:
         return ReachEnv(params=params, object_ids=params.objects.train, observation="state",
                         scene_dir=args.scene_dir, objects_manifest=args.objects_manifest)
 
+    policy = {"oracle": oracle_policy, "random": random_policy}[args.policy]
     started = time.perf_counter()
     env = make_env()
-    in_order = run_episodes(env, oracle_policy, specs, grasp=grasp)
+    in_order = run_episodes(env, policy, specs, grasp=grasp)
     env.close()
-    alone = run_episodes_alone(make_env, oracle_policy, specs, grasp=grasp)  # each as the evaluate stage runs it
+    alone = run_episodes_alone(make_env, policy, specs, grasp=grasp)  # each as the evaluate stage runs it
     keys = [k for k in COMPARED if k in in_order[0]]
     differing = [i for i, (a, b) in enumerate(zip(in_order, alone)) if any(a[k] != b[k] for k in keys)]
     largest = {k: max(abs(float(a[k]) - float(b[k])) for a, b in zip(in_order, alone)) for k in keys}
     print(json.dumps({
-        "episodes": len(specs), "grasp": grasp is not None,
+        "episodes": len(specs), "policy": args.policy, "grasp": grasp is not None,
         "episodes_that_differ": len(differing), "first_that_differs": differing[0] if differing else None,
         "largest_difference": largest,
         "grasp_outcomes_that_differ": sum(a.get("grasp_success") != b.get("grasp_success") for a, b in zip(in_order, alone)),

@@ -137,18 +137,20 @@ def test_grasp_falls_counts_objects_off_the_table_by_whether_the_hand_had_them(t
 
 
 @pytest.mark.slow
-def test_reach_episodes_do_not_depend_on_the_episodes_before_them(scene_assets):
-    """Reach episodes alone: the same results in one env in order as each in a fresh env (a reset that leaked
-    state from the episode before would break it). With the grasp the benchmark reports what differs."""
+def test_episode_independence_compares_episodes_in_order_with_each_alone(scene_assets):
+    """Two reach episodes of random actions: the same results in one env in order as each in a fresh env (a reset
+    that leaked the joint states would break it; over hundreds of episodes about one in 100-200 differs in the last
+    bits: benchmarks/RESULTS.md). With the grasp the benchmark reports what differs."""
     objects = ",".join(scene_assets.object_ids)
     command = [sys.executable, str(ROOT / "benchmarks" / "episode_independence.py"), "--episodes", "2",
                "--scene-dir", str(scene_assets.scene_dir), "--objects-manifest", str(scene_assets.objects_manifest),
                "--set", f"objects.pretrain={scene_assets.object_ids[0]}", f"objects.train=[{objects}]", "objects.held_out=[]",
                "scene.camera_resolution=32", "env.max_steps=6"]
-    reach = subprocess.run([*command, "--no-grasp"], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    reach = subprocess.run([*command, "--no-grasp", "--policy", "random"], capture_output=True, text=True, timeout=600,
+                           cwd=ROOT)
     assert reach.returncode == 0, reach.stderr[-2000:]
     report = json.loads(reach.stdout)
-    assert report["episodes"] == 2 and not report["grasp"]
+    assert report["episodes"] == 2 and not report["grasp"] and report["policy"] == "random"
     assert report["episodes_that_differ"] == 0 and set(report["largest_difference"].values()) == {0.0}
     grasp = subprocess.run(command, capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert grasp.returncode == 0, grasp.stderr[-2000:]
