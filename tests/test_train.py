@@ -20,7 +20,7 @@ from dqpipe.errors import ConfigError, DqpipeError, RunStopped
 from dqpipe.learn.agent import ImageSAC
 from dqpipe.learn.checkpoint import latest_checkpoint
 from dqpipe.learn.compute import describe
-from dqpipe.learn.train import RunPaths, TrainingRun, pretrained_inputs
+from dqpipe.learn.train import RunPaths, TrainingRun, fingerprint, pretrained_inputs
 
 
 @pytest.fixture(scope="module")
@@ -202,6 +202,15 @@ sys.exit(exit_status(lambda: TrainingRun(params, "pretrain", RunPaths(Path({str(
     logged = [int(row["step"]) for row in csv.DictReader((tmp_path / "metrics" / "episodes.csv").open())]
     assert logged == sorted(set(logged)) and logged[-1] >= 400
 
+
+def test_an_unfinished_run_resumes_whatever_the_worker_count(tiny_params):
+    """The worker count changes no frame and no row, so it is not part of the run's fingerprint: a run cut short
+    with one setting resumes with another (its posed scenes, cached under the fingerprint, are the same bytes).
+    Regression: as ``evaluate.workers`` it sat inside the evaluate section the fingerprint hashes."""
+    assert fingerprint(tiny_params, "pretrain", None) == fingerprint(dataclasses.replace(tiny_params, workers=3),
+                                                                      "pretrain", None)
+    other_seed = dataclasses.replace(tiny_params, seed=tiny_params.seed + 1)
+    assert fingerprint(other_seed, "pretrain", None) != fingerprint(tiny_params, "pretrain", None)
 
 def _group_processes(group: int) -> list[int]:
     """The pids of the live processes of process group ``group`` (from /proc)."""
