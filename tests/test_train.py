@@ -226,14 +226,17 @@ def _group_processes(group: int) -> list[int]:
 
 
 @pytest.mark.slow
-def test_ctrl_c_while_worker_processes_render_the_posed_scenes_stops_the_stage_in_one_line(tiny_params, scene_assets,
-                                                                                          tmp_path):
-    """A Ctrl-C reaches the whole process group: the workers rendering the posed scenes end at once, and the stage,
-    before its first step, exits 130 with one line saying so, leaving no process. Regression: the training's
-    stop handler kept the stage waiting on the ended workers, and it died of a BrokenProcessPool traceback."""
+@pytest.mark.parametrize("signum, workers", [(signal.SIGINT, 2), (signal.SIGTERM, 1)])
+def test_a_stop_while_the_posed_scenes_render_ends_the_stage_in_one_line(tiny_params, scene_assets, tmp_path, signum,
+                                                                        workers):
+    """A stop before the first step ends the stage within a chunk of scenes, exit 130, one line, no process left:
+    a Ctrl-C (to the process group, workers included: they end at once) while 2 workers render, or a SIGTERM (to
+    the stage alone) while it renders them itself. Regressions: the training's stop handler kept the stage waiting
+    on the ended workers, and it died of a BrokenProcessPool traceback; a SIGTERM let the rendering (10 min at the
+    learning profile's budget) and a first episode run before the stage stopped."""
     sac = dataclasses.replace(tiny_params.sac, encoder="aux_only", aux_snapshots=4000, aux_snapshot_frames=2)
     params_file = tmp_path / "params.yaml"
-    params_file.write_text(json.dumps(dataclasses.asdict(dataclasses.replace(tiny_params, sac=sac, workers=2))))
+    params_file.write_text(json.dumps(dataclasses.asdict(dataclasses.replace(tiny_params, sac=sac, workers=workers))))
     stage = subprocess.Popen(
         [sys.executable, str(Path(__file__).resolve().parents[1] / "stages" / "pretrain.py"), "--params", str(params_file),
          "--scene-dir", str(scene_assets.scene_dir), "--objects-manifest", str(scene_assets.objects_manifest),
@@ -241,15 +244,24 @@ def test_ctrl_c_while_worker_processes_render_the_posed_scenes_stops_the_stage_i
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # as in a terminal, not a background job
     deadline = time.monotonic() + 120
-    while len(_group_processes(stage.pid)) < 4 and stage.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.1)  # the stage, the fork server and its two workers
-    time.sleep(1.0)
-    os.killpg(stage.pid, signal.SIGINT)
-    out, err = stage.communicate(timeout=120)
+    started = 4 if workers > 1 else 1  # the stage (with its fork server and its two workers)
+    while not ((tmp_path / ".run.work").exists() and len(_group_processes(stage.pid)) >= started) \
+            and stage.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    time.sleep(1.5)
+    try:
+        if signum == signal.SIGINT:
+            os.killpg(stage.pid, signum)
+        else:
+            stage.send_signal(signum)
+        out, err = stage.communicate(timeout=60)
+    finally:
+        if stage.poll() is None:  # a stage that did not stop: no process of it outlives the test
+            os.killpg(stage.pid, signal.SIGKILL)
     assert stage.returncode == 130, err[-2000:]
     lines = [line for line in err.splitlines() if not line.startswith("pybullet build time")]
-    assert lines == ["stopped: pretrain stopped by SIGINT while rendering its posed scenes, before its first step: "
-                     "re-run the stage to start it"], err[-2000:]
+    assert lines == [f"stopped: pretrain stopped by {signum.name} while rendering its posed scenes, before its first "
+                     "step: re-run the stage to start it"], err[-2000:]
     assert not (tmp_path / "run").exists() and not (tmp_path / "metrics").exists()
     time.sleep(0.5)
     assert _group_processes(stage.pid) == []  # no worker, no fork server

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -209,14 +209,22 @@ rather than loaded, other objects loaded before), though every pose it reports i
 
 
 def collect_snapshots_in_workers(scene: SnapshotScene, specs: Sequence[EpisodeSpec], poses: SnapshotPoses,
-                                 rng: np.random.Generator, workers: int,
-                                 scenes_per_chunk: int = SCENES_PER_CHUNK) -> SnapshotSet:
+                                 rng: np.random.Generator, workers: int, scenes_per_chunk: int = SCENES_PER_CHUNK,
+                                 between_chunks: Callable[[], None] = lambda: None) -> SnapshotSet:
     """The posed scenes of :func:`collect_snapshots`, rendered by ``workers`` processes at once (0: one per CPU; 1: in
     this process) in chunks of ``scenes_per_chunk`` consecutive scenes, each chunk in a fresh env. The pose draws
     are all drawn here first, so the set is the same, byte for byte, for any number of workers (not for another
-    chunk size)."""
+    chunk size). ``between_chunks`` is called before each chunk is handed out and before each result is taken; an
+    exception it raises stops the rendering (the chunks not started are dropped)."""
     scenes = draw_scene_poses(specs, poses, rng)
     chunks = [scenes[start:start + scenes_per_chunk] for start in range(0, len(scenes), scenes_per_chunk)]
     with job_executor(SnapshotRenderer(scene), worker_count(workers, len(chunks)), preload=WORKER_PRELOAD) as submit:
-        futures = [submit(chunk) for chunk in chunks]
-        return _snapshot_set([future.result() for future in futures])
+        futures = []
+        for chunk in chunks:  # with one worker, a submit renders its chunk here and now
+            between_chunks()
+            futures.append(submit(chunk))
+        parts = []
+        for future in futures:
+            between_chunks()
+            parts.append(future.result())
+    return _snapshot_set(parts)

@@ -369,15 +369,19 @@ class TrainingRun:
             seed = int(np.random.SeedSequence([self.params.seed, SNAPSHOT_STREAM, STAGES.index(self.stage)]).generate_state(1)[0])
             specs = episode_list(seed, sac.aux_snapshots, self.object_ids, scene.spawn_center_xy_m, scene.spawn_half_extent_m)
             scene_of_stage = SnapshotScene(self.params, tuple(self.object_ids), self.scene_dir, self.objects_manifest)
+
+            def stop_if_asked() -> None:  # SIGTERM or Ctrl-C: before the first step there is nothing to checkpoint
+                if self.stop_signal is not None:
+                    raise RunStopped(f"{self.stage} stopped by {self.stop_signal} while rendering its posed scenes, "
+                                     "before its first step: re-run the stage to start it")
+
             try:
                 snapshots = collect_snapshots_in_workers(scene_of_stage, specs, SnapshotPoses.from_sac(sac),
-                                                         np.random.default_rng(seed), self.params.workers)
+                                                         np.random.default_rng(seed), self.params.workers,
+                                                         between_chunks=stop_if_asked)
             except BrokenProcessPool:
-                if self.stop_signal is None:
-                    raise
-                # A Ctrl-C reached the workers too, and ended them (dqpipe.workers): nothing to checkpoint yet.
-                raise RunStopped(f"{self.stage} stopped by {self.stop_signal} while rendering its posed scenes, "
-                                 "before its first step: re-run the stage to start it") from None
+                stop_if_asked()  # a Ctrl-C reached the workers too, and ended them (dqpipe.workers)
+                raise
             snapshots.save(self.snapshot_cache, self.fingerprint)
         self.snapshot_seconds = time.perf_counter() - started
         source = "rendered" if cached is None else f"read from {self.snapshot_cache}"
