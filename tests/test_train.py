@@ -212,6 +212,7 @@ def test_an_unfinished_run_resumes_whatever_the_worker_count(tiny_params):
     other_seed = dataclasses.replace(tiny_params, seed=tiny_params.seed + 1)
     assert fingerprint(other_seed, "pretrain", None) != fingerprint(tiny_params, "pretrain", None)
 
+
 def _group_processes(group: int) -> list[int]:
     """The pids of the live processes of process group ``group`` (from /proc)."""
     pids = []
@@ -254,7 +255,7 @@ def test_a_stop_while_the_posed_scenes_render_ends_the_stage_in_one_line(tiny_pa
             os.killpg(stage.pid, signum)
         else:
             stage.send_signal(signum)
-        out, err = stage.communicate(timeout=60)
+        _, err = stage.communicate(timeout=60)
     finally:
         if stage.poll() is None:  # a stage that did not stop: no process of it outlives the test
             os.killpg(stage.pid, signal.SIGKILL)

@@ -133,8 +133,8 @@ def render_scenes(env: ReachEnv, scenes: Sequence[ScenePoses]) -> dict[str, np.n
     for spec, draws in scenes:
         env.reset(options={"episode": spec})
         target_position, target_rotation = env.target_position, Rotation.from_quat(env.home_target_quat_xyzw)
-        for share_home, *rest in draws:
-            noise, yaw_offset, tilt = np.asarray(rest[:3]), rest[3], np.asarray(rest[4:])
+        for draw in draws:
+            share_home, noise, yaw_offset, tilt = draw[0], draw[1:4], draw[4], draw[5:8]
             position = target_position + share_home * (home - target_position) + noise
             position[2] = max(position[2], floor)
             yaw = Rotation.from_rotvec([0.0, 0.0, yaw_offset])
