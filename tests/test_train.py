@@ -234,7 +234,8 @@ def test_a_stop_while_the_posed_scenes_render_ends_the_stage_in_one_line(tiny_pa
     a Ctrl-C (to the process group, workers included: they end at once) while 2 workers render, or a SIGTERM (to
     the stage alone) while it renders them itself. Regressions: the training's stop handler kept the stage waiting
     on the ended workers, and it died of a BrokenProcessPool traceback; a SIGTERM let the rendering (10 min at the
-    learning profile's budget) and a first episode run before the stage stopped."""
+    learning profile's budget) and a first episode run before the stage stopped; the handler's first line promised a
+    checkpoint at the episode's end."""
     sac = dataclasses.replace(tiny_params.sac, encoder="aux_only", aux_snapshots=4000, aux_snapshot_frames=2)
     params_file = tmp_path / "params.yaml"
     params_file.write_text(json.dumps(dataclasses.asdict(dataclasses.replace(tiny_params, sac=sac, workers=workers))))
@@ -255,7 +256,7 @@ def test_a_stop_while_the_posed_scenes_render_ends_the_stage_in_one_line(tiny_pa
             os.killpg(stage.pid, signum)
         else:
             stage.send_signal(signum)
-        _, err = stage.communicate(timeout=60)
+        out, err = stage.communicate(timeout=60)
     finally:
         if stage.poll() is None:  # a stage that did not stop: no process of it outlives the test
             os.killpg(stage.pid, signal.SIGKILL)
@@ -263,6 +264,9 @@ def test_a_stop_while_the_posed_scenes_render_ends_the_stage_in_one_line(tiny_pa
     lines = [line for line in err.splitlines() if not line.startswith("pybullet build time")]
     assert lines == [f"stopped: pretrain stopped by {signum.name} while rendering its posed scenes, before its first "
                      "step: re-run the stage to start it"], err[-2000:]
+    # What the stop handler says at once fits the moment (it said "at the end of this episode, after a checkpoint").
+    assert f"pretrain: {signum.name}: stopping within this chunk of posed scenes (before the first step: nothing to " \
+           "checkpoint)" in out, out[-2000:]
     assert not (tmp_path / "run").exists() and not (tmp_path / "metrics").exists()
     time.sleep(0.5)
     assert _group_processes(stage.pid) == []  # no worker, no fork server

@@ -226,6 +226,7 @@ class TrainingRun:
         self.snapshot_seconds = 0.0  # this session's posed-scene collection (sac.aux_snapshots)
         self.last_checkpoint: int | None = None
         self.stop_signal: str | None = None  # set by SIGTERM or Ctrl-C: checkpoint and stop at the episode's end
+        self.rendering_snapshots = False  # while the posed scenes render, a stop ends the stage within a chunk
 
     def _claim_work_dir(self, fresh: bool) -> None:
         """Lock the run's work folder (one process per run); a fresh start clears what a run killed before its
@@ -375,6 +376,7 @@ class TrainingRun:
                     raise RunStopped(f"{self.stage} stopped by {self.stop_signal} while rendering its posed scenes, "
                                      "before its first step: re-run the stage to start it")
 
+            self.rendering_snapshots = True
             try:
                 snapshots = collect_snapshots_in_workers(scene_of_stage, specs, SnapshotPoses.from_sac(sac),
                                                          np.random.default_rng(seed), self.params.workers,
@@ -382,6 +384,8 @@ class TrainingRun:
             except BrokenProcessPool:
                 stop_if_asked()  # a Ctrl-C reached the workers too, and ended them (dqpipe.workers)
                 raise
+            finally:
+                self.rendering_snapshots = False
             snapshots.save(self.snapshot_cache, self.fingerprint)
         self.snapshot_seconds = time.perf_counter() - started
         source = "rendered" if cached is None else f"read from {self.snapshot_cache}"
@@ -414,8 +418,9 @@ class TrainingRun:
             self.stop_signal = signal.Signals(signum).name
             for replaced_signum, handler in replaced.items():
                 signal.signal(replaced_signum, handler)
-            print(f"{self.stage}: {self.stop_signal}: stopping at the end of this episode, after a checkpoint "
-                  f"(send it again to stop at once)", flush=True)
+            when = ("within this chunk of posed scenes (before the first step: nothing to checkpoint)"
+                    if self.rendering_snapshots else "at the end of this episode, after a checkpoint")
+            print(f"{self.stage}: {self.stop_signal}: stopping {when} (send it again to stop at once)", flush=True)
 
         replaced = {signum: signal.signal(signum, request_stop) or signal.SIG_DFL for signum in (signal.SIGTERM, signal.SIGINT)}
         return replaced
