@@ -138,9 +138,9 @@ def test_grasp_falls_counts_objects_off_the_table_by_whether_the_hand_had_them(t
 
 @pytest.mark.slow
 def test_episode_independence_compares_episodes_in_order_with_each_alone(scene_assets):
-    """Two reach episodes of random actions: the same results in one env in order as each in a fresh env (a reset
-    that leaked the joint states would break it; over hundreds of episodes about one in 100-200 differs in the last
-    bits: benchmarks/RESULTS.md). With the grasp the benchmark reports what differs."""
+    """Two evaluation episodes, with random actions and with the oracle and its grasp, and two drawn as training
+    draws them: the same results in one env in order as each in a fresh env (before session 28 the episode after a
+    grasp differed, and about one reach episode in 100-200: benchmarks/RESULTS.md)."""
     objects = ",".join(scene_assets.object_ids)
     command = [sys.executable, str(ROOT / "benchmarks" / "episode_independence.py"), "--episodes", "2",
                "--scene-dir", str(scene_assets.scene_dir), "--objects-manifest", str(scene_assets.objects_manifest),
@@ -156,6 +156,14 @@ def test_episode_independence_compares_episodes_in_order_with_each_alone(scene_a
     assert grasp.returncode == 0, grasp.stderr[-2000:]
     report = json.loads(grasp.stdout)
     assert report["grasp"] and {"grasp_lift_m", "grasp_success"} <= set(report["largest_difference"])
+    assert report["episodes_that_differ"] == 0  # each episode in a world of its own
+    # Episodes drawn as training draws them, each replayed in a fresh env from its draw state (a resume's case).
+    training = subprocess.run([*command, "--draws", "training", "--policy", "random"], capture_output=True, text=True,
+                              timeout=600, cwd=ROOT)
+    assert training.returncode == 0, training.stderr[-2000:]
+    report = json.loads(training.stdout)
+    assert (report["draws"], report["episodes"], report["grasp"]) == ("training", 2, False)
+    assert report["episodes_that_differ"] == 0 and set(report["largest_difference"].values()) == {0.0}
 
 
 def test_evaluation_workers_prints_json_with_both_worker_counts_on_the_same_rows(scene_assets):

@@ -168,8 +168,9 @@ def test_released_object_falls_with_its_real_mass(make_env):
 
 
 def test_a_repeated_object_is_moved_not_reloaded_and_held_again(make_env):
-    """Pre-training resets the same object every episode: it is moved to the new spawn pose (as placed
-    by a fresh load), held static again even after a grasp released it, and knocked over only when free."""
+    """A reset of a world that has not stepped (the posed scenes reset one per scene) with the same object: it is
+    moved to the new spawn pose (as placed by a fresh load), held static again even after a grasp released it, and
+    knocked over only when free."""
     env = make_env(reach_object="static")
     unwrapped = env.unwrapped
     first = EpisodeSpec("061_foam_brick", (0.05, -0.5), 0.3)
@@ -199,7 +200,7 @@ def test_a_repeated_object_is_moved_not_reloaded_and_held_again(make_env):
 def test_an_episode_replays_bit_for_bit_in_a_fresh_env_from_its_draws_and_actions(make_env):
     """What a resumed training run relies on: an episode in progress at a checkpoint, drawn again in a new
     process's env from its draw state and stepped with its actions, reaches the same observations as in the env
-    that ran it after other episodes (of the same object, moved there rather than loaded: pre-training's case)."""
+    that ran it after other episodes of the same object (pre-training's case)."""
     env = make_env(object_ids=["061_foam_brick"], privileged=True).unwrapped  # the target, as the aux head learns it
     actions = np.random.default_rng(5).uniform(-1, 1, (3, 4, 6)).astype(np.float32)
     episodes = []
@@ -219,6 +220,27 @@ def test_an_episode_replays_bit_for_bit_in_a_fresh_env_from_its_draws_and_action
             for key in live_observation:
                 np.testing.assert_array_equal(live_observation[key], replayed_observation[key], err_msg=key)
         fresh.close()
+
+
+def test_an_episode_is_the_same_whatever_the_env_ran_before(make_env, small_params):
+    """Regression: PyBullet keeps solver state across a reset that no joint or body state shows (after a grasp
+    always, after many reach episodes now and then), so an episode depended on the episodes its env had run before:
+    a validation on what the training env had run, a resumed run's replay on the env it replays in. Each stepped
+    episode now leaves its world behind, and an episode after a grasp is the episode in a fresh env."""
+    from dqpipe.evaluate import oracle_policy, run_episode
+
+    can = ["005_tomato_soup_can"]
+    first = EpisodeSpec("005_tomato_soup_can", (0.02, -0.5), 0.4, reset_seed=3)
+    second = EpisodeSpec("005_tomato_soup_can", (-0.06, -0.44), -0.9, reset_seed=4)
+    grasp = small_params.evaluate.grasp
+    env = make_env(object_ids=can, observation="state", max_steps=20)
+    before = run_episode(env, oracle_policy, first, grasp=grasp)
+    assert before["grasp_fingers_in_contact_after_close"] >= 2  # a real grip, which leaves solver state behind
+    old_world = env.unwrapped.world
+    after = run_episode(env, oracle_policy, second, grasp=grasp)
+    assert env.unwrapped.world is not old_world and old_world.closed  # a fresh client, the old one disconnected
+    alone = run_episode(make_env(object_ids=can, observation="state", max_steps=20), oracle_policy, second, grasp=grasp)
+    np.testing.assert_equal(after, alone)  # every field exactly (NaN where both are)
 
 
 def test_random_cartesian_steps_are_small_joint_motions(make_env):

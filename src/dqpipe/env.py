@@ -119,14 +119,9 @@ class ReachEnv(gym.Env):
             scene = dataclasses.replace(scene, camera_resolution=camera_resolution)
         self.scene = scene
 
-        self.world = World.from_scene(scene)
-        self.table_id = self.world.add_table()
-        self.robot = Robot(self.world, project_path(scene_dir), scene, self.cfg)
-        self.task = ReachTask(
-            self.world, self.catalogue, self.cfg, params.reward_params, measure=measure, reward_fn=reward_fn,
-            table_top_base_z_m=self.robot.table_top_base_z_m, reference_yaw_rad=tcp_yaw(self.robot.home_quat_xyzw),
-            closing_yaw_offset_rad=self.robot.closing_yaw_offset_rad,
-        )
+        self._scene_dir = project_path(scene_dir)
+        self._measure, self._reward_fn = measure, reward_fn
+        self._build_world()
 
         resolution = scene.camera_resolution
         spaces_ = {"tcp": spaces.Box(-np.inf, np.inf, (9,), np.float32)}
@@ -136,6 +131,17 @@ class ReachEnv(gym.Env):
             spaces_["target"] = spaces.Box(-np.inf, np.inf, (9,), np.float32)
         self.observation_space = spaces.Dict(spaces_)
         self.action_space = spaces.Box(-1.0, 1.0, (self.robot.action_dims,), np.float32)
+
+    def _build_world(self) -> None:
+        """A new PyBullet world with the table and the robot, and the task on it."""
+        self.world = World.from_scene(self.scene)
+        self.table_id = self.world.add_table()
+        self.robot = Robot(self.world, self._scene_dir, self.scene, self.cfg)
+        self.task = ReachTask(
+            self.world, self.catalogue, self.cfg, self.params.reward_params, measure=self._measure,
+            reward_fn=self._reward_fn, table_top_base_z_m=self.robot.table_top_base_z_m,
+            reference_yaw_rad=tcp_yaw(self.robot.home_quat_xyzw), closing_yaw_offset_rad=self.robot.closing_yaw_offset_rad,
+        )
 
     # ---- Gymnasium API ------------------------------------------------------------------------
 
@@ -150,8 +156,17 @@ class ReachEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Start an episode; ``options={"episode": EpisodeSpec}`` fixes the draw (evaluation);
-        ``options={"draw_state": state}`` sets ``np_random`` to ``state`` (see ``episode_draw_state``) first."""
+        ``options={"draw_state": state}`` sets ``np_random`` to ``state`` (see ``episode_draw_state``) first.
+
+        An episode starts in a world that has never stepped: after one that did, the reset builds a new world,
+        because PyBullet keeps solver state across a reset that no body state shows, and an episode would depend on
+        the episodes before it. So an episode is a function of its
+        draws and actions alone, in a long-lived env (training, validation) as in a fresh one (a resume's replay).
+        A reset that follows one never stepped (the posed scenes' renders) keeps the world."""
         super().reset(seed=seed)
+        if self.world.steps_taken:
+            self.world.close()
+            self._build_world()
         options = options or {}
         if options.get("draw_state") is not None:
             self.np_random.bit_generator.state = options["draw_state"]

@@ -163,8 +163,8 @@ def pose_columns(prefix: str, position_m, quat_xyzw) -> dict[str, float]:
 
 
 def run_episodes(env, policy: Policy, specs: Sequence[EpisodeSpec], **kwargs) -> list[dict]:
-    """``run_episode`` for each spec in ``env``, numbered in order (reach episodes: these do not depend on the
-    ones before them; for episodes that end in a grasp see :func:`run_episodes_alone`)."""
+    """``run_episode`` for each spec in ``env``, numbered in order (each in a world of its own: the env builds a
+    new one after a stepped episode, so no row depends on the episodes before it)."""
     rows = []
     for index, spec in enumerate(specs):
         row = {"episode": index, **run_episode(env, policy, spec, **kwargs)}
@@ -186,11 +186,10 @@ def run_episodes_alone(make_env: Callable[[], object], policies: Policy | Sequen
     """``run_episode`` for each spec in an env of its own (``make_env()``, closed after it), numbered in order;
     ``policies`` is one policy or one per spec.
 
-    A reset puts every joint and the object back exactly, and reach episodes in one env do not depend on the
-    ones before them; but after a grasp PyBullet keeps state that no joint state shows, and the next episode
-    in the same env differs from the same episode in a fresh one (``benchmarks/episode_independence.py``). So
-    the evaluation, whose episodes end in a grasp, runs each in its own env: a row is a function of the policy
-    and the spec alone, whatever ran before it.
+    A row is a function of the policy and the spec alone, whatever ran before it: after a grasp PyBullet keeps
+    state that no joint state shows (``benchmarks/episode_independence.py``), and the evaluation ran each episode
+    in an env of its own (session 24) before the env started each episode after a stepped one in a new world
+    (session 28). An env per episode also makes each one a job that any worker process can run.
     """
     policies = list(policies) if isinstance(policies, Sequence) else [policies] * len(specs)
     return [{"episode": index, **run_episode_alone(make_env, policy, spec, **kwargs)}

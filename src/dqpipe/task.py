@@ -352,7 +352,7 @@ class ReachTask:
         position_base = np.array([*spec.position_xy_m, self.table_top_base_z_m + info.com_height_m])
         position_world, quat_world = self.world.pose_base_to_world(position_base, spawn_quat_xyzw(info, spec.yaw_rad))
         if self.object_body is not None and self.loaded_object_id == spec.object_id:
-            # The same object again (every pre-training episode): move it instead of reloading its URDF.
+            # The same object again in a world that has not stepped (the posed scenes' renders): move it, not reload it.
             self.world.set_static(self.object_body, False)
             self.world.set_body_pose(self.object_body, position_world, quat_world)
         else:
@@ -361,7 +361,7 @@ class ReachTask:
             self.object_body = self.world.load_object(info.urdf, position_world, quat_world)
             self.loaded_object_id = spec.object_id
             # Placed as a moved one is: loadURDF's pose differs from a teleport's in the last bits, and an
-            # episode must not depend on whether its object was already there (a resume replays it in a fresh env).
+            # episode must not depend on whether its object was already there.
             self.world.set_body_pose(self.object_body, position_world, quat_world)
         if self.cfg.reach_object == "static":
             self.world.set_static(self.object_body, True)

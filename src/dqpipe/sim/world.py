@@ -96,6 +96,8 @@ class World:
         self.table_id: int | None = None
         self.robot_id: int | None = None
         self._dynamics: dict[int, tuple[float, tuple[float, float, float]]] = {}  # of bodies held static
+        self.steps_taken = 0
+        """Physics steps taken so far (:meth:`step`): a world that has stepped carries solver state no reset removes."""
 
         self.client_id: int = p.connect(p.DIRECT)
         self._closed = False
@@ -130,6 +132,10 @@ class World:
         if not self._closed:
             p.disconnect(physicsClientId=self.client_id)
             self._closed = True
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
 
     def __enter__(self) -> "World":
         return self
@@ -352,6 +358,7 @@ class World:
         """Advance the simulation by ``n`` time steps of ``time_step_s``."""
         for _ in range(int(n)):
             p.stepSimulation(physicsClientId=self.client_id)
+        self.steps_taken += int(n)
 
     def contacts(self, body_a: int, body_b: int | None = None, link_a: int | None = None) -> list[Contact]:
         """Contact points of ``body_a`` (optionally only its link ``link_a``) with ``body_b`` or any body.
