@@ -9,7 +9,7 @@ In one process, on the scene the ``scene`` stage built, with the params of ``--p
 - (b) ``training``: ``ImageSAC.learn`` (collection plus updates at ``sac.train_freq``, ``sac.batch_size``)
   after the replay buffer holds more than ``learning_starts`` transitions;
 - (c) ``validation``: one validation round (``pretrain.eval_episodes`` deterministic episodes, or
-  ``--validation-episodes`` scaled up to it).
+  ``--validation-episodes`` scaled up to it), in ``workers`` processes as a training run's.
 
 From those: ``training_over_env`` (b/a per env step), ``env_over_minimal`` (a/d), and the projected wall time
 of a full run with these params: pre-training and fine-tuning steps (warm-up steps at env speed, the rest at
@@ -26,6 +26,7 @@ import os
 import platform
 import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -38,10 +39,9 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from dqpipe.cli import add_scene_options, exit_status
-from dqpipe.evaluate import agent_policy, run_episodes  # noqa: E402
 from dqpipe.learn.agent import make_agent  # noqa: E402
 from dqpipe.learn.compute import describe  # noqa: E402
-from dqpipe.learn.train import make_env, training_env  # noqa: E402
+from dqpipe.learn.train import make_env, training_env, validation_rows  # noqa: E402
 from dqpipe.profile import params_with  # noqa: E402
 from dqpipe.sim.robot import Robot  # noqa: E402
 from dqpipe.sim.world import World  # noqa: E402
@@ -141,13 +141,14 @@ def main() -> None:
     # Means, as (b) is a mean: an episode's reset lands in one step and belongs to the cost of stepping.
     env_s = statistics.mean(env_before + env_after)
 
-    # (c): one validation round on the validation env and list, as TrainingRun.validate does.
+    # (c): one validation round on the validation list, as TrainingRun.validate runs it (``workers`` processes).
     learner_env.close()
-    validation_env = make_env(params, object_ids, args.scene_dir, args.objects_manifest)
     specs = episode_list(params.evaluate.episode_seed + 1, args.validation_episodes, object_ids,
                          params.scene.spawn_center_xy_m, params.scene.spawn_half_extent_m)
     start = time.perf_counter()
-    run_episodes(validation_env, agent_policy(model), specs)
+    with tempfile.TemporaryDirectory() as scratch:
+        validation_rows(model, params, object_ids, specs, weights=Path(scratch) / "model.zip", scene_dir=args.scene_dir,
+                        objects_manifest=args.objects_manifest)
     per_episode_s = (time.perf_counter() - start) / len(specs)
 
     # The projected full run with these params.
@@ -166,7 +167,8 @@ def main() -> None:
         "benchmark": "training",
         "params": {"train_freq": sac.train_freq, "gradient_steps": sac.gradient_steps, "batch_size": sac.batch_size,
                    "torch_threads": sac.torch_threads, "encoder": sac.encoder, "resolution": params.scene.camera_resolution,
-                   "physics_substeps": params.env.physics_substeps, "assignments": args.assignments},
+                   "physics_substeps": params.env.physics_substeps, "workers": params.workers,
+                   "assignments": args.assignments},
         "env_step_ms": ms(env_s),
         "env_step_median_ms": ms(statistics.median(env_before + env_after)),
         "minimal_scene_step_ms": ms(minimal_mean),
@@ -188,7 +190,7 @@ def main() -> None:
         "note": "mean ms per env step (env: resets included; training: collection, updates and resets); "
                 "projection = warm-up steps at env speed + the rest at training speed + validation rounds",
     }
-    env.close(), validation_env.close(), minimal.close()
+    env.close(), minimal.close()
     JSON_OUT.write(json.dumps(report, indent=1) + "\n")
     JSON_OUT.flush()
 

@@ -272,6 +272,67 @@ def test_a_stop_while_the_posed_scenes_render_ends_the_stage_in_one_line(tiny_pa
     assert _group_processes(stage.pid) == []  # no worker, no fork server
 
 
+def test_a_validation_round_is_the_same_for_any_worker_count_and_torch_threads(tiny_params, scene_assets, tmp_path):
+    """A validation round runs as the evaluation runs an agent's: each episode in an env of its own, ``workers``
+    processes at once, the agent acting with one torch thread. One worker and one torch thread give the figures
+    that two workers and two torch threads give."""
+    params = dataclasses.replace(tiny_params, pretrain=dataclasses.replace(tiny_params.pretrain, eval_episodes=4))
+    training = TrainingRun(params, "pretrain", RunPaths(tmp_path / "run", tmp_path / "metrics"),
+                           scene_dir=scene_assets.scene_dir, objects_manifest=scene_assets.objects_manifest,
+                           progress_bar=False)
+    threads = torch.get_num_threads()
+    try:
+        training.prepare()
+        alone = training.validate(0)
+        training.params = dataclasses.replace(params, workers=2)
+        torch.set_num_threads(2)
+        assert training.validate(0) == alone
+    finally:
+        training.release()
+        torch.set_num_threads(threads)
+    assert alone["step"] == 0 and 0.0 <= alone["success_pose"] <= 1.0 and alone["linear_error_m"] > 0
+
+
+@pytest.mark.slow
+def test_a_ctrl_c_while_workers_validate_still_ends_in_a_checkpoint(tiny_params, scene_assets, tmp_path):
+    """A Ctrl-C (to the process group) while 2 workers run a validation round ends them at once; the round runs
+    again in the stage's process, its checkpoint is written, and the stage stops at that episode's end with one line,
+    no process left. Without that the stage died of the workers' BrokenProcessPool and lost the steps since its last
+    checkpoint; a stop asked for during a round waited for the next episode's end at a rollout's end."""
+    pretrain = dataclasses.replace(tiny_params.pretrain, steps=48, eval_every=24, eval_episodes=60)
+    params_file = tmp_path / "params.yaml"
+    params_file.write_text(json.dumps(dataclasses.asdict(dataclasses.replace(tiny_params, pretrain=pretrain, workers=2))))
+    stage = subprocess.Popen(
+        [sys.executable, str(Path(__file__).resolve().parents[1] / "stages" / "pretrain.py"), "--params", str(params_file),
+         "--scene-dir", str(scene_assets.scene_dir), "--objects-manifest", str(scene_assets.objects_manifest),
+         "--run-dir", str(tmp_path / "run"), "--metrics-dir", str(tmp_path / "metrics")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # as in a terminal, not a background job
+    deadline = time.monotonic() + 180
+    while not (list((tmp_path / ".run.work").glob("*/validation_model.zip")) and len(_group_processes(stage.pid)) >= 4) \
+            and stage.poll() is None and time.monotonic() < deadline:  # the stage, its fork server and 2 workers
+        time.sleep(0.05)
+    time.sleep(0.5)
+    try:
+        os.killpg(stage.pid, signal.SIGINT)
+        out, err = stage.communicate(timeout=120)
+    finally:
+        if stage.poll() is None:
+            os.killpg(stage.pid, signal.SIGKILL)
+    assert stage.returncode == 130, err[-2000:]
+    assert "pretrain: SIGINT ended the validation's worker processes: running its episodes in this process" in out, out[-2000:]
+    work = next((tmp_path / ".run.work").iterdir())
+    # Step 24 ends an episode and a rollout: the stop asked for during the round lands right after its checkpoint.
+    state = json.loads((work / "run" / "checkpoint" / "state.json").read_text())
+    assert (state["steps"], state["last_validated"]) == (24, 24), state
+    assert [int(row["step"]) for row in csv.DictReader((work / "metrics" / "validation.csv").open())] == [24]
+    lines = [line for line in err.splitlines() if not line.startswith("pybullet build time")]
+    assert lines == ["stopped: pretrain stopped by SIGINT at step 24 of 48, its checkpoint saved: re-run the stage to "
+                     "continue"], err[-2000:]
+    time.sleep(0.5)
+    assert _group_processes(stage.pid) == []
+
+
 def _parameters(model) -> dict:
     return {k: v.detach().clone() for k, v in model.policy.state_dict().items()}
 

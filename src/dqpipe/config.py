@@ -273,8 +273,9 @@ class Params:
     evaluate: EvaluateParams
     workers: int = dataclasses.field(default=0, metadata=_check(_non_negative))
     """Processes at once (0: one per CPU) for the work whose results do not depend on how it is split: the
-    evaluation's episodes (each in an env of its own) and a training stage's posed scenes (in chunks, each in a fresh
-    env). Neither a DVC dependency nor part of a run's fingerprint; params files from before it mean 0."""
+    evaluation's episodes and a training stage's validation rounds (each episode in an env of its own) and posed
+    scenes (in chunks, each in a fresh env). Neither a DVC dependency nor part of a run's fingerprint; params files
+    from before it mean 0."""
 
 
 def _type_name(tp: Any) -> str:

@@ -217,7 +217,8 @@ class EpisodeJob:
     """One evaluation episode: ``policy`` (agent | shuffled_images | oracle | do_nothing | blind) on ``spec``, in an
     env drawing from ``object_ids``. ``record``: also return the images the agent saw, step by step;
     ``images``: for ``shuffled_images``, the images another episode showed (uint8 (6, H, W) per step);
-    ``pose``: for ``blind``, its fixed pose, base frame (position m, quaternion x y z w)."""
+    ``pose``: for ``blind``, its fixed pose, base frame (position m, quaternion x y z w); ``grasp``: False for the
+    reach alone (a training run's validation)."""
 
     policy: str
     object_ids: tuple[str, ...]
@@ -225,6 +226,7 @@ class EpisodeJob:
     record: bool = False
     images: tuple[np.ndarray, ...] | None = None
     pose: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+    grasp: bool = True
 
 
 class EpisodeRunner:
@@ -275,7 +277,7 @@ class EpisodeRunner:
                             observation="images" if job.policy in IMAGE_POLICIES else "state")
 
         with one_torch_thread() if job.policy in IMAGE_POLICIES else contextlib.nullcontext():
-            row = run_episode_alone(make_env, policy, job.spec, grasp=params.evaluate.grasp,
+            row = run_episode_alone(make_env, policy, job.spec, grasp=params.evaluate.grasp if job.grasp else None,
                                     success_thresholds_m=params.evaluate.success_thresholds_m,
                                     success_threshold_rad=params.evaluate.success_threshold_rad)
         return row, frames

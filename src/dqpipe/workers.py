@@ -96,7 +96,9 @@ def _start_fork_server_deaf_to_ctrl_c() -> None:
 
 @contextlib.contextmanager
 def _ctrl_c_held() -> Iterator[None]:
-    """A Ctrl-C inside is held until the block ends, then raised (in the main thread; elsewhere signals never land)."""
+    """A Ctrl-C inside is held until the block ends, then given to the handler SIGINT had (Python's raises
+    ``KeyboardInterrupt``; a training run's asks it to stop after a checkpoint). In the main thread only: elsewhere
+    signals never land."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -107,4 +109,7 @@ def _ctrl_c_held() -> Iterator[None]:
     finally:
         signal.signal(signal.SIGINT, previous)
     if caught:
-        raise KeyboardInterrupt
+        if callable(previous):
+            previous(signal.SIGINT, None)
+        elif previous != signal.SIG_IGN:
+            raise KeyboardInterrupt

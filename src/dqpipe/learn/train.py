@@ -13,7 +13,8 @@ Metrics of the run, under ``metrics/<stage>/`` (DVC plots and metrics):
 
 Validation: every ``eval_every`` steps, ``eval_episodes`` deterministic episodes (the mean of the
 policy) on a fixed list drawn from ``evaluate.episode_seed + 1`` (the test list of the evaluate
-stage uses ``evaluate.episode_seed``, so validation never sees test episodes).
+stage uses ``evaluate.episode_seed``, so validation never sees test episodes), run as the evaluation runs an
+agent's (:func:`validation_rows`: ``workers`` processes, one torch thread, the reach alone).
 
 Best checkpoint criterion: the highest validation ``success_pose`` rate (final error < 20 mm and
 < ``evaluate.success_threshold_rad``); ties go to the lower mean final ``linear_error_m``.
@@ -58,7 +59,7 @@ from dqpipe.compute_record import label, merge
 from dqpipe.config import Params
 from dqpipe.env import ReachEnv
 from dqpipe.errors import DqpipeError, RunStopped
-from dqpipe.evaluate import agent_policy, run_episodes, summarize_reach
+from dqpipe.evaluate import WORKER_PRELOAD, EpisodeJob, EpisodeRunner, EvaluationSetup, summarize_reach
 from dqpipe.io import (
     atomic_dir,
     remove_unfinished_dirs,
@@ -72,6 +73,7 @@ from dqpipe.learn.compute import describe
 from dqpipe.learn.pace import pace_text
 from dqpipe.learn.snapshots import SnapshotPoses, SnapshotScene, SnapshotSet, collect_snapshots_in_workers
 from dqpipe.task import episode_list
+from dqpipe.workers import job_executor, worker_count
 
 STAGES = ("pretrain", "finetune")
 SNAPSHOT_STREAM = 13  # the posed scenes' seeds: apart from the training, validation and evaluation episodes
@@ -188,15 +190,15 @@ class _TrainingCallback(BaseCallback):
         # a resume makes the owed update first, so it continues exactly where the run stopped.
         validating = getattr(self, "validation_due", False)
         # A stop waits for an episode's end, so that a resume has no episode to replay.
-        stopping = self.run.stop_signal is not None and getattr(self, "episode_ended", False)
-        if not (validating or stopping):
+        episode_ended = getattr(self, "episode_ended", False)
+        if not (validating or (self.run.stop_signal is not None and episode_ended)):
             return
         self.validation_due = False
         self.model.synchronize()  # overlapped updates finish, their rollout's transitions are stored
         pending = self.num_timesteps > self.model.learning_starts
         if validating:
             self.run.validate_and_checkpoint(self.num_timesteps, update_pending=pending)
-        if stopping:
+        if self.run.stop_signal is not None and episode_ended:  # a stop asked for during the validation counts too
             if self.run.last_checkpoint != self.num_timesteps:
                 self.run.checkpoint(self.num_timesteps, update_pending=pending)
             raise RunStopped(f"{self.run.stage} stopped by {self.run.stop_signal} at step {self.num_timesteps} of "
@@ -279,7 +281,6 @@ class TrainingRun:
         resumable = self._resumable_state()
         state = resumable[1] if resumable else None
         self.env = env = training_env(self.params, self.object_ids, self.scene_dir, self.objects_manifest)
-        self.validation_env = make_env(self.params, self.object_ids, self.scene_dir, self.objects_manifest)
         self.validation_specs = episode_list(
             self.params.evaluate.episode_seed + 1, self.section.eval_episodes, self.object_ids,
             self.params.scene.spawn_center_xy_m, self.params.scene.spawn_half_extent_m,
@@ -458,7 +459,6 @@ class TrainingRun:
         }
         write_json_atomic(self.paths.metrics_dir / "summary.json", summary)
         env.close()
-        self.validation_env.close()
         if getattr(self.model, "_logger", None) is not None:
             self.model.logger.close()  # TensorBoard's files, before the run folder moves
         self._publish()
@@ -480,17 +480,27 @@ class TrainingRun:
         self.episodes = []
 
     def validate(self, step: int) -> dict:
-        rows = run_episodes(
-            self.validation_env, agent_policy(self.model), self.validation_specs,
-            success_thresholds_m=self.params.evaluate.success_thresholds_m,
-            success_threshold_rad=self.params.evaluate.success_threshold_rad,
-        )
-        summary = summarize_reach(rows)
+        summary = summarize_reach(self._validation_rows())
         result = {"step": step, "mean_return": summary["return"]["mean"]}
         for key in ("linear_error_m", "angle_error_rad", "euler_error_rad"):
             result[key] = summary[key]["mean"]
         result.update({k: v for k, v in summary.items() if k.startswith("success_")})
         return result
+
+    def _validation_rows(self) -> list[dict]:
+        """The validation round (:func:`validation_rows`). A Ctrl-C ends its worker processes at once
+        (``dqpipe.workers``): the round then runs again in this process, so the checkpoint after it still comes."""
+        where = dict(weights=self.work_dir / "validation_model.zip", scene_dir=self.scene_dir,
+                     objects_manifest=self.objects_manifest)
+        try:
+            return validation_rows(self.model, self.params, self.object_ids, self.validation_specs, **where)
+        except BrokenProcessPool:
+            if self.stop_signal is None:
+                raise
+            print(f"{self.stage}: {self.stop_signal} ended the validation's worker processes: running its episodes in "
+                  "this process, then the checkpoint", flush=True)
+            return validation_rows(self.model, dataclasses.replace(self.params, workers=1), self.object_ids,
+                                   self.validation_specs, **where)
 
     @staticmethod
     def _better(candidate: dict, best: dict | None) -> bool:
@@ -538,6 +548,20 @@ class TrainingRun:
                 "update_pending": update_pending, "last_validated": self.last_validated,
                 "wall_seconds": self._wall_seconds(), "compute": self.compute,
             })
+
+
+def validation_rows(model, params: Params, object_ids, specs, *, weights: Path, scene_dir: Path,
+                    objects_manifest: Path) -> list[dict]:
+    """A validation round: ``model``'s deterministic episodes on ``specs`` (the reach alone), run as the evaluation
+    runs an agent's. The weights of this moment are saved to ``weights`` for ``params.workers`` processes to load;
+    each episode runs in an env of its own, the agent acting with one torch thread. So the rows are the same for
+    any worker count and any ``sac.torch_threads``."""
+    model.save(str(weights))
+    runner = EpisodeRunner(EvaluationSetup(params, Path(weights), Path(scene_dir), Path(objects_manifest)))
+    jobs = [EpisodeJob("agent", tuple(object_ids), spec, grasp=False) for spec in specs]
+    with job_executor(runner, worker_count(params.workers, len(jobs)), preload=WORKER_PRELOAD) as submit:
+        futures = [submit(job) for job in jobs]
+        return [{"episode": index, **future.result()[0]} for index, future in enumerate(futures)]
 
 
 def make_env(params: Params, object_ids, scene_dir: Path, objects_manifest: Path) -> ReachEnv:
