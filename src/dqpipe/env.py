@@ -160,9 +160,9 @@ class ReachEnv(gym.Env):
 
         An episode starts in a world that has never stepped: after one that did, the reset builds a new world,
         because PyBullet keeps solver state across a reset that no body state shows, and an episode would depend on
-        the episodes before it. So an episode is a function of its
-        draws and actions alone, in a long-lived env (training, validation) as in a fresh one (a resume's replay).
-        A reset that follows one never stepped (the posed scenes' renders) keeps the world."""
+        the episodes before it. So an episode is a function of its draws and actions alone, in a long-lived env
+        (training) as in a fresh one (a resume's replay). A reset that follows one never stepped (the posed scenes'
+        renders) keeps the world."""
         super().reset(seed=seed)
         if self.world.steps_taken:
             self.world.close()
