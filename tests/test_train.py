@@ -226,6 +226,19 @@ def _group_processes(group: int) -> list[int]:
     return pids
 
 
+def _pretrain_stage_in_its_own_group(params, scene_assets, tmp_path) -> subprocess.Popen:
+    """``stages/pretrain.py`` on ``params`` into ``tmp_path``, leading a process group of its own with Ctrl-C's
+    default action, as in a terminal (a background job would ignore it): ``os.killpg`` reaches its workers too."""
+    params_file = tmp_path / "params.yaml"
+    params_file.write_text(json.dumps(dataclasses.asdict(params)))
+    return subprocess.Popen(
+        [sys.executable, str(Path(__file__).resolve().parents[1] / "stages" / "pretrain.py"), "--params", str(params_file),
+         "--scene-dir", str(scene_assets.scene_dir), "--objects-manifest", str(scene_assets.objects_manifest),
+         "--run-dir", str(tmp_path / "run"), "--metrics-dir", str(tmp_path / "metrics")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("signum, workers", [(signal.SIGINT, 2), (signal.SIGTERM, 1)])
 def test_a_stop_while_the_posed_scenes_render_ends_the_stage_in_one_line(tiny_params, scene_assets, tmp_path, signum,
@@ -237,14 +250,8 @@ def test_a_stop_while_the_posed_scenes_render_ends_the_stage_in_one_line(tiny_pa
     learning profile's budget) and a first episode run before the stage stopped; the handler's first line promised a
     checkpoint at the episode's end."""
     sac = dataclasses.replace(tiny_params.sac, encoder="aux_only", aux_snapshots=4000, aux_snapshot_frames=2)
-    params_file = tmp_path / "params.yaml"
-    params_file.write_text(json.dumps(dataclasses.asdict(dataclasses.replace(tiny_params, sac=sac, workers=workers))))
-    stage = subprocess.Popen(
-        [sys.executable, str(Path(__file__).resolve().parents[1] / "stages" / "pretrain.py"), "--params", str(params_file),
-         "--scene-dir", str(scene_assets.scene_dir), "--objects-manifest", str(scene_assets.objects_manifest),
-         "--run-dir", str(tmp_path / "run"), "--metrics-dir", str(tmp_path / "metrics")],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # as in a terminal, not a background job
+    stage = _pretrain_stage_in_its_own_group(dataclasses.replace(tiny_params, sac=sac, workers=workers), scene_assets,
+                                             tmp_path)
     deadline = time.monotonic() + 120
     started = 4 if workers > 1 else 1  # the stage (with its fork server and its two workers)
     while not ((tmp_path / ".run.work").exists() and len(_group_processes(stage.pid)) >= started) \
@@ -300,14 +307,8 @@ def test_a_ctrl_c_while_workers_validate_still_ends_in_a_checkpoint(tiny_params,
     no process left. Without that the stage died of the workers' BrokenProcessPool and lost the steps since its last
     checkpoint; a stop asked for during a round waited for the next episode's end at a rollout's end."""
     pretrain = dataclasses.replace(tiny_params.pretrain, steps=48, eval_every=24, eval_episodes=60)
-    params_file = tmp_path / "params.yaml"
-    params_file.write_text(json.dumps(dataclasses.asdict(dataclasses.replace(tiny_params, pretrain=pretrain, workers=2))))
-    stage = subprocess.Popen(
-        [sys.executable, str(Path(__file__).resolve().parents[1] / "stages" / "pretrain.py"), "--params", str(params_file),
-         "--scene-dir", str(scene_assets.scene_dir), "--objects-manifest", str(scene_assets.objects_manifest),
-         "--run-dir", str(tmp_path / "run"), "--metrics-dir", str(tmp_path / "metrics")],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # as in a terminal, not a background job
+    stage = _pretrain_stage_in_its_own_group(dataclasses.replace(tiny_params, pretrain=pretrain, workers=2),
+                                             scene_assets, tmp_path)
     deadline = time.monotonic() + 180
     while not (list((tmp_path / ".run.work").glob("*/validation_model.zip")) and len(_group_processes(stage.pid)) >= 4) \
             and stage.poll() is None and time.monotonic() < deadline:  # the stage, its fork server and 2 workers

@@ -196,8 +196,9 @@ def run_episodes_alone(make_env: Callable[[], object], policies: Policy | Sequen
             for index, (policy, spec) in enumerate(zip(policies, specs, strict=True))]
 
 
-WORKER_PRELOAD = ("dqpipe.evaluate", "dqpipe.env", "dqpipe.learn.agent")
-"""What a worker needs, imported once by the fork server before it forks them."""
+WORKER_PRELOAD = ("dqpipe.evaluate", "dqpipe.env", "dqpipe.learn.agent", "torch._dynamo")
+"""What a worker needs, imported once by the fork server before it forks them (``torch._dynamo``: torch imports it
+at the first optimizer a loaded agent builds, about 1.4 s in each worker otherwise)."""
 IMAGE_POLICIES = ("agent", "shuffled_images")
 """The policies that see the cameras; the others (``oracle``, ``do_nothing``, ``blind``) run on state-only envs."""
 

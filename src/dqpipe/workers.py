@@ -37,9 +37,7 @@ def job_executor(runner: Callable[[Any], Any], workers: int, preload: Sequence[s
     if workers == 1:
         yield _submit_here(runner)
         return
-    context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(list(preload))
-    _start_fork_server_deaf_to_ctrl_c()
+    context = start_fork_server(preload)
     pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context,
                                                   initializer=_start_worker, initargs=(runner,))
 
@@ -55,6 +53,16 @@ def job_executor(runner: Callable[[Any], Any], workers: int, preload: Sequence[s
         pool.shutdown(wait=True, cancel_futures=True)
         raise
     pool.shutdown(wait=True)
+
+
+def start_fork_server(preload: Sequence[str] = ()) -> multiprocessing.context.BaseContext:
+    """Start the fork server (if it is not running) that imports ``preload`` before it forks the workers; returns its
+    context. It imports them in the background: started early (a training stage, before its first validation
+    round), its imports overlap the caller's work instead of delaying the first pool."""
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(list(preload))
+    _start_fork_server_deaf_to_ctrl_c()
+    return context
 
 
 def _submit_here(runner: Callable[[Any], Any]) -> Submit:

@@ -73,7 +73,7 @@ from dqpipe.learn.compute import describe
 from dqpipe.learn.pace import pace_text
 from dqpipe.learn.snapshots import SnapshotPoses, SnapshotScene, SnapshotSet, collect_snapshots_in_workers
 from dqpipe.task import episode_list
-from dqpipe.workers import job_executor, worker_count
+from dqpipe.workers import job_executor, start_fork_server, worker_count
 
 STAGES = ("pretrain", "finetune")
 SNAPSHOT_STREAM = 13  # the posed scenes' seeds: apart from the training, validation and evaluation episodes
@@ -285,6 +285,8 @@ class TrainingRun:
             self.params.evaluate.episode_seed + 1, self.section.eval_episodes, self.object_ids,
             self.params.scene.spawn_center_xy_m, self.params.scene.spawn_half_extent_m,
         )
+        if worker_count(self.params.workers, len(self.validation_specs)) > 1:
+            start_fork_server(WORKER_PRELOAD)  # its imports (seconds) overlap the setup, not the first round
         fine_tuning = state is None and self.init_model is not None
         # Every check (the replay buffer's memory guard among them) runs before any old output is touched.
         continuing = self.init_model is not None
