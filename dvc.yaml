@@ -24,6 +24,7 @@ stages:
       - stages/convert.py
       - src/dqpipe/__init__.py
       - src/dqpipe/assets/catalogue.py
+      - src/dqpipe/assets/ycb_objects.csv
       - src/dqpipe/assets/mesh.py
       - src/dqpipe/assets/resting.py
       - src/dqpipe/assets/ycb.py
@@ -45,6 +46,7 @@ stages:
       - stages/scene.py
       - src/dqpipe/__init__.py
       - src/dqpipe/assets/catalogue.py
+      - src/dqpipe/assets/ycb_objects.csv
       - src/dqpipe/assets/robot.py
       - src/dqpipe/cli.py
       - src/dqpipe/config.py
@@ -77,6 +79,7 @@ stages:
       - stages/pretrain.py
       - src/dqpipe/__init__.py
       - src/dqpipe/assets/catalogue.py
+      - src/dqpipe/assets/ycb_objects.csv
       - src/dqpipe/cli.py
       - src/dqpipe/compute_record.py
       - src/dqpipe/config.py
@@ -102,6 +105,7 @@ stages:
     params:
       - seed
       - reward
+      - reward_form
       - objects.pretrain
       - scene
       - env
@@ -136,6 +140,7 @@ stages:
       - stages/finetune.py
       - src/dqpipe/__init__.py
       - src/dqpipe/assets/catalogue.py
+      - src/dqpipe/assets/ycb_objects.csv
       - src/dqpipe/cli.py
       - src/dqpipe/compute_record.py
       - src/dqpipe/config.py
@@ -162,6 +167,7 @@ stages:
     params:
       - seed
       - reward
+      - reward_form
       - objects.train
       - scene
       - env
@@ -194,6 +200,7 @@ stages:
       - stages/evaluate.py
       - src/dqpipe/__init__.py
       - src/dqpipe/assets/catalogue.py
+      - src/dqpipe/assets/ycb_objects.csv
       - src/dqpipe/cli.py
       - src/dqpipe/config.py
       - src/dqpipe/dq.py
@@ -225,6 +232,7 @@ stages:
     params:
       - seed
       - reward
+      - reward_form
       - objects
       - scene
       - env
@@ -246,6 +254,7 @@ stages:
       - stages/report.py
       - src/dqpipe/__init__.py
       - src/dqpipe/assets/catalogue.py
+      - src/dqpipe/assets/ycb_objects.csv
       - src/dqpipe/cli.py
       - src/dqpipe/compute_record.py
       - src/dqpipe/config.py
@@ -275,6 +284,7 @@ stages:
     params:
       - seed
       - reward
+      - reward_form
       - objects
       - env
       - reward_params

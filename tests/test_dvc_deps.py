@@ -69,7 +69,20 @@ def test_every_stage_depends_on_all_the_code_it_can_run():
                 continue  # an empty package marker runs nothing
             if not covered(path, deps):
                 missing.append(f"{name}: {path.relative_to(ROOT)}")
+            for data in package_data_read(path):
+                if not covered(data, deps):
+                    missing.append(f"{name}: {data.relative_to(ROOT)} (read by {path.name})")
     assert not missing, "stages missing deps on code they run:\n" + "\n".join(missing)
+
+
+def package_data_read(path: Path) -> set[Path]:
+    """The package's data files (its files that are not Python) whose name a module holds as a string: the files
+    it reads with ``importlib.resources`` or beside itself. Regression: convert writes each object's mass from
+    ``assets/ycb_objects.csv`` but did not depend on it."""
+    data = {p for p in PACKAGE.rglob("*") if p.is_file() and p.suffix not in (".py", ".pyc")}
+    strings = {node.value for node in ast.walk(ast.parse(path.read_text()))
+               if isinstance(node, ast.Constant) and isinstance(node.value, str)}
+    return {p for p in data if p.name in strings}
 
 
 def test_editing_the_report_retrains_nothing():
@@ -131,3 +144,64 @@ def test_stage_paths_come_from_the_dvc_yaml_cmd():
                 continue  # the report's provenance: DVC's own file, not a dep
             assert any(path == d or d.startswith(path.rstrip("/") + "/") or path.startswith(d.rstrip("/") + "/")
                        for d in declared), f"{name}: {option} {path} is neither a dep nor an out"
+
+
+def params_read(path: Path) -> set[str]:
+    """The top-level params.yaml sections a file reads as ``params.<section>`` or ``self.params.<section>``."""
+    import dataclasses
+
+    from dqpipe.config import Params
+
+    sections = {field.name for field in dataclasses.fields(Params)}
+    read = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Attribute) and node.attr in sections:
+            owner = node.value
+            if (isinstance(owner, ast.Name) and owner.id == "params") or (
+                    isinstance(owner, ast.Attribute) and owner.attr == "params"):
+                read.add(node.attr)
+    return read
+
+
+# Sections that a module in a stage's import closure reads but the stage never uses: (stage, section) -> why.
+# The check works per module, so it cannot tell a branch the stage never takes. config.py is not scanned: it
+# validates the whole file, whichever stage loads it. ``workers`` changes no result (above).
+READ_BUT_UNUSED = {
+    ("scene", "reward"): "the scene checks build an env only to render it: they take no step, so earn no reward",
+    ("scene", "reward_form"): "as reward",
+    ("scene", "reward_params"): "as reward",
+    ("pretrain", "finetune"): "dqpipe.learn.train reads it only for the finetune stage",
+    ("finetune", "pretrain"): "dqpipe.learn.train reads it only for the pretrain stage",
+}
+
+
+def test_every_stage_declares_the_params_its_code_reads():
+    """A param that a stage's code reads but its ``params:`` leaves out changes nothing for DVC: ``dvc exp run -S``
+    of it re-runs nothing and reports the old results under the new value. Regression: no stage declared
+    ``reward_form``, so ``-S reward_form=progress`` alone trained nothing."""
+    stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
+    missing = []
+    for name, stage in stages.items():
+        script = ROOT / "stages" / f"{name}.py"
+        read = set().union(*(params_read(path) for path in import_closure(script) | {script} if path.name != "config.py"))
+        declared = {entry.split(".")[0] for entry in stage.get("params", []) if isinstance(entry, str)}
+        missing += [f"{name}: {section}" for section in sorted(read - declared - {"workers"})
+                    if (name, section) not in READ_BUT_UNUSED]
+    assert not missing, "stages reading params they do not declare:\n" + "\n".join(missing)
+
+
+def test_a_training_stage_declares_exactly_the_params_its_fingerprint_hashes():
+    """One list, ``dqpipe.learn.train.training_params``, says what shapes a training run: DVC re-runs the stage and
+    an unfinished run starts again (its fingerprint) on the same changes, never one without the other."""
+    from dqpipe.learn.train import training_params
+
+    stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
+    for name in ("pretrain", "finetune"):
+        declared = [entry for entry in stages[name]["params"] if isinstance(entry, str)]
+        assert sorted(declared) == sorted(training_params(name)), name
+
+
+def test_the_params_check_sees_a_read_through_self(tmp_path):
+    source = tmp_path / "module.py"
+    source.write_text("def f(self, params):\n    return self.params.reward_form, params.sac.gamma, other.seed\n")
+    assert params_read(source) == {"reward_form", "sac"}

@@ -213,6 +213,30 @@ def test_an_unfinished_run_resumes_whatever_the_worker_count(tiny_params):
     assert fingerprint(other_seed, "pretrain", None) != fingerprint(tiny_params, "pretrain", None)
 
 
+def test_the_fingerprint_follows_every_param_and_input_that_shapes_the_run(tiny_params, tmp_path):
+    """An unfinished run resumes only under the same inputs. Regressions: the fingerprint left out ``reward_form``
+    (a killed eq9 run resumed under the progress form) and the data the stage reads (a rebuilt scene or rebuilt
+    objects resumed a run trained on the old ones); it also hashed the evaluation's own settings, so a changed
+    ``evaluate.episodes`` started a training run again for nothing."""
+    scene, manifest = tmp_path / "scene", tmp_path / "objects.json"
+    (scene / "meshes").mkdir(parents=True)
+    (scene / "meshes" / "table.obj").write_text("v 0 0 0\n")
+    manifest.write_text("{}")
+    data = (scene, manifest)
+
+    def of(params, data=data):
+        return fingerprint(params, "pretrain", None, data=data)
+
+    base = of(tiny_params)
+    other_form = "progress" if tiny_params.reward_form == "eq9" else "eq9"
+    assert of(dataclasses.replace(tiny_params, reward_form=other_form)) != base
+    assert of(dataclasses.replace(tiny_params, evaluate=dataclasses.replace(tiny_params.evaluate, episodes=7))) == base
+    assert of(dataclasses.replace(tiny_params, finetune=dataclasses.replace(tiny_params.finetune, steps=99))) == base
+    (scene / "meshes" / "table.obj").write_text("v 0 0 1\n")
+    assert of(tiny_params) != base
+    assert of(tiny_params, data=(scene, tmp_path / "missing.json")) != of(tiny_params)  # and no error: the stage names it
+
+
 def _group_processes(group: int) -> list[int]:
     """The pids of the live processes of process group ``group`` (from /proc)."""
     pids = []

@@ -114,26 +114,67 @@ def stage_settings(params: Params, stage: str):
     raise ValueError(f"unknown stage {stage!r}: use one of {', '.join(STAGES)}")
 
 
-def code_fingerprint() -> str:
-    """Hash of the dqpipe package's source: a checkpoint never resumes under changed code."""
-    package = Path(__file__).resolve().parents[1]
+# The params that shape a training stage's run, as dotted keys of params.yaml: its fingerprint hashes exactly
+# these, and dvc.yaml's stage lists exactly these (tests/test_dvc_deps.py), so DVC re-runs the stage and an
+# unfinished run restarts on the same changes. ``workers`` is not one: no result depends on it.
+SHARED_TRAINING_PARAMS = (
+    "seed", "reward", "reward_form", "scene", "env", "reward_params", "sac",
+    "evaluate.episode_seed", "evaluate.success_thresholds_m", "evaluate.success_threshold_rad",
+)
+
+
+def training_params(stage: str) -> tuple[str, ...]:
+    """The dotted params.yaml keys that shape ``stage``'s run: the shared ones, its objects and its own section."""
+    objects = {"pretrain": "objects.pretrain", "finetune": "objects.train"}
+    if stage not in objects:
+        raise ValueError(f"unknown stage {stage!r}: use one of {', '.join(STAGES)}")
+    return SHARED_TRAINING_PARAMS + (objects[stage], stage)
+
+
+def training_data(scene_dir: Path, objects_manifest: Path) -> tuple[Path, ...]:
+    """The data a training stage reads, as dvc.yaml lists it: the scene, the objects' manifest and their folder
+    (the manifest's paths are relative to its own folder)."""
+    return Path(scene_dir), Path(objects_manifest), Path(objects_manifest).parent / "objects"
+
+
+def _param_value(params: Params, key: str):
+    value = params
+    for part in key.split("."):
+        value = getattr(value, part)
+    return value
+
+
+def tree_digest(root: Path, *, skip=lambda path: False) -> str | None:
+    """sha256 of the file ``root``, or of every file under the folder ``root`` (its path relative to ``root`` and
+    its bytes, in sorted order); None where there is none (the stage then names the missing input)."""
+    root = Path(root)
+    if root.is_file():
+        return hashlib.sha256(root.read_bytes()).hexdigest()
+    if not root.is_dir():
+        return None
     digest = hashlib.sha256()
-    for source in sorted(package.rglob("*.py")):
-        digest.update(source.relative_to(package).as_posix().encode())
-        digest.update(source.read_bytes())
+    for path in sorted(p for p in root.rglob("*") if p.is_file() and not skip(p)):
+        digest.update(path.relative_to(root).as_posix().encode() + b"\0")
+        digest.update(hashlib.sha256(path.read_bytes()).digest())
     return digest.hexdigest()
 
 
-def fingerprint(params: Params, stage: str, init_model: Path | None) -> str:
-    """Hash of everything that shapes a run (params, code, initial weights): a checkpoint only
-    resumes a run with the same one."""
-    object_ids, section = stage_settings(params, stage)
-    relevant = {
-        "stage": stage, "seed": params.seed, "reward": params.reward, "objects": object_ids,
-        "scene": params.scene, "env": params.env, "reward_params": params.reward_params,
-        "sac": params.sac, "section": section, "evaluate": params.evaluate,
+def code_fingerprint() -> str:
+    """Hash of the dqpipe package (its source and its data files, ``assets/ycb_objects.csv`` among them): a
+    checkpoint never resumes under changed code."""
+    package = Path(__file__).resolve().parents[1]
+    return tree_digest(package, skip=lambda path: "__pycache__" in path.parts or path.suffix == ".pyc")
+
+
+def fingerprint(params: Params, stage: str, init_model: Path | None, data: tuple[Path, ...] = ()) -> str:
+    """Hash of everything that shapes a run: the params of :func:`training_params`, the code, the initial weights
+    and the contents of the ``data`` files and folders it reads (the scene, the converted objects and their
+    manifest): a checkpoint only resumes a run with the same one."""
+    relevant = {key: _param_value(params, key) for key in training_params(stage)}
+    relevant |= {
+        "stage": stage, "code": code_fingerprint(),
         "init": hashlib.sha256(init_model.read_bytes()).hexdigest() if init_model else None,
-        "code": code_fingerprint(),
+        "data": [tree_digest(path) for path in data],
     }
     text = json.dumps(relevant, default=lambda o: dataclasses.asdict(o) if dataclasses.is_dataclass(o) else str(o), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
@@ -215,7 +256,7 @@ class TrainingRun:
         self.scene_dir, self.objects_manifest = Path(scene_dir), Path(objects_manifest)
         self.init_model, self.init_replay_buffer = init_model, init_replay_buffer
         self.progress_bar = sys.stderr.isatty() if progress_bar is None else progress_bar
-        self.fingerprint = fingerprint(params, stage, init_model)
+        self.fingerprint = fingerprint(params, stage, init_model, data=training_data(self.scene_dir, self.objects_manifest))
         # Everything is written to the run's work folder; the outputs get it when the run has finished.
         self.work_dir = work_root(paths.run_dir) / self.fingerprint
         self.paths = RunPaths(self.work_dir / "run", self.work_dir / "metrics")
