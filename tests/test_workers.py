@@ -1,6 +1,7 @@
 """dqpipe.workers: jobs in this process or in worker processes, the same results, and a Ctrl-C held while a job is
 handed to a pool."""
 
+import contextlib
 import os
 import signal
 
@@ -43,3 +44,48 @@ def test_a_ctrl_c_held_while_a_job_is_handed_over_reaches_the_handler_sigint_had
             os.kill(os.getpid(), signal.SIGINT)  # ignored before: ignored after
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+def test_the_workers_end_when_the_process_that_started_them_is_killed(tmp_path):
+    """Regression: a stage killed outright (SIGTERM to the evaluate stage, as ``scripts/grid-stop`` sends; SIGKILL;
+    the OOM killer) left its workers and their fork server alive for good: each worker holds both ends of its job
+    queue, so it never reads an end of file. They kept ~0.5 GB each and the stage's stdout, so whatever read that
+    (a test, ``dvc``, a pipe) waited for ever."""
+    import subprocess
+    import sys
+    import time
+
+    pids_file = tmp_path / "worker_pids"
+    script = tmp_path / "stage.py"
+    script.write_text(f"""
+import os, time
+from dqpipe.workers import job_executor
+def pid(_):
+    return os.getpid()
+if __name__ == "__main__":
+    with job_executor(pid, 2) as submit:
+        futures = [submit(i) for i in range(8)]
+        open({str(pids_file)!r}, "w").write(" ".join(str(p) for p in sorted({{f.result() for f in futures}})))
+        time.sleep(60)
+""")
+    stage = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 120
+        while not (pids_file.exists() and pids_file.read_text()) and time.monotonic() < deadline:
+            assert stage.poll() is None, stage.stdout.read().decode()
+            time.sleep(0.2)
+        workers = [int(pid) for pid in pids_file.read_text().split()]
+        assert workers
+        stage.kill()
+        stage.wait()
+        deadline = time.monotonic() + 30
+        while any(os.path.exists(f"/proc/{pid}") for pid in workers) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        alive = [pid for pid in workers if os.path.exists(f"/proc/{pid}")]
+        assert not alive, f"workers {alive} outlived the process that started them"
+        stage.stdout.read()  # every holder of the stage's stdout has ended: no wait for ever
+    finally:
+        stage.kill()
+        for pid in [int(p) for p in pids_file.read_text().split()] if pids_file.exists() else []:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)

@@ -13,8 +13,10 @@ import concurrent.futures
 import contextlib
 import multiprocessing
 import os
+import select
 import signal
 import threading
+import time
 from collections.abc import Callable, Iterator, Sequence
 from multiprocessing import forkserver
 from typing import Any
@@ -39,7 +41,7 @@ def job_executor(runner: Callable[[Any], Any], workers: int, preload: Sequence[s
         return
     context = start_fork_server(preload)
     pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context,
-                                                  initializer=_start_worker, initargs=(runner,))
+                                                  initializer=_start_worker, initargs=(runner, os.getpid()))
 
     def submit(job: Any) -> concurrent.futures.Future:
         with _ctrl_c_held():  # a submit may start a worker: cut short, its process would be lost to the shutdown
@@ -77,11 +79,44 @@ def _submit_here(runner: Callable[[Any], Any]) -> Submit:
 _WORKER_RUNNER: Callable[[Any], Any] | None = None
 
 
-def _start_worker(runner: Callable[[Any], Any]) -> None:
+def _start_worker(runner: Callable[[Any], Any], owner: int) -> None:
     global _WORKER_RUNNER
     # A Ctrl-C ends a worker at once and quietly: the main process reports it.
     signal.signal(signal.SIGINT, lambda signum, frame: os._exit(130))
+    _end_with(owner)
     _WORKER_RUNNER = runner
+
+
+def _end_with(owner: int) -> None:
+    """End this worker when the process ``owner`` (the pool's) ends, however it ends. A worker holds both ends of its
+    job queue, so a pool whose process was killed (SIGTERM, SIGKILL, the OOM killer) never closes it: the worker,
+    and the fork server it keeps alive, would wait for ever, holding memory and the owner's stdout."""
+    try:
+        handle = os.pidfd_open(owner)
+    except (AttributeError, OSError):  # no pidfd (not Linux 5.3+): poll the owner's pid instead
+        handle = None
+    if handle is None and not _alive(owner):
+        os._exit(1)
+
+    def watch() -> None:
+        if handle is not None:
+            select.select([handle], [], [])  # readable once the owner has ended
+        else:
+            while _alive(owner):
+                time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="end-with-owner", daemon=True).start()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _run_in_worker(job: Any) -> Any:
