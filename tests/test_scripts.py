@@ -153,3 +153,53 @@ def test_clone_run_continues_only_the_carried_state_of_a_run(tmp_path):
     result = clone_run()
     assert result.returncode == 2 and "are two states of one run: delete runs/dq-x" in result.stderr
     assert (repo / "runs" / "dq-x" / ".git").exists()
+
+
+def test_a_clone_refused_for_a_bad_override_is_not_taken_for_a_made_one_next_time(tmp_path):
+    """Regression: ``clone-run`` cloned, then applied the profiles and KEY=VALUEs; a bad value (``seed=one``) was
+    refused, but the clone stayed, so the corrected command skipped the profile step and ran the full budget with
+    the cloned params.yaml's seed."""
+    repo = tmp_path / "repo"
+    subprocess.run(["git", "clone", "-q", str(ROOT), str(repo)], check=True)
+    shutil.copytree(ROOT / "scripts", repo / "scripts", dirs_exist_ok=True)  # the scripts under test, as edited
+    for need in ("data/scene/robot.urdf", "data/ycb/objects.json", "dvc.lock", "data/robotiq/x", "data/ycb/raw/x",
+                 "data/ycb/objects/x"):
+        (repo / need).parent.mkdir(parents=True, exist_ok=True)
+        (repo / need).touch()
+    env = {k: v for k, v in os.environ.items() if k != "CLONE_REV"}
+    result = subprocess.run([str(repo / "scripts" / "clone-run"), "short", "dq-x", "learn", "seed=one"],
+                            capture_output=True, text=True, timeout=120, env=env)
+    assert result.returncode == 2 and "seed must be an integer" in result.stderr
+    assert not (repo / "runs" / "dq-x").exists() and not (repo / "runs" / "dq-x.partial").exists()
+
+
+def test_grid_stop_stops_only_the_stages_of_its_own_checkout(tmp_path):
+    """Regression: ``scripts/grid-stop`` sent SIGTERM to every ``python stages/...`` on the machine (a test's
+    pipeline, another checkout's grid), not only to the stages of its checkout's runs/ clones."""
+    import time
+
+    repo = tmp_path / "repo"
+    shutil.copytree(ROOT / "scripts", repo / "scripts")
+    stage = ("import signal, sys, time\n"
+             "signal.signal(signal.SIGTERM, lambda *a: sys.exit(3))\n"
+             "open('started', 'w').close()\n"
+             "time.sleep(120)\n")
+    processes = {}
+    for where in (repo / "runs" / "dq-x", tmp_path / "elsewhere"):
+        (where / "stages").mkdir(parents=True)
+        (where / "stages" / "evaluate.py").write_text(stage)
+        processes[where.name] = subprocess.Popen([sys.executable, "stages/evaluate.py"], cwd=where)
+    try:
+        deadline = time.monotonic() + 30
+        while not all((p / "started").exists() for p in (repo / "runs" / "dq-x", tmp_path / "elsewhere")):
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+        stop = subprocess.Popen([str(repo / "scripts" / "grid-stop")], stdout=subprocess.PIPE, text=True)
+        assert processes["dq-x"].wait(timeout=30) == 3  # ours: stopped (and reaped here, as dvc would)
+        out, _ = stop.communicate(timeout=60)
+        assert stop.returncode == 0 and "every stage stopped with its checkpoint" in out
+        assert processes["elsewhere"].poll() is None, out  # not ours: left running
+        assert str(tmp_path / "elsewhere") not in out
+    finally:
+        for process in processes.values():
+            process.kill()
