@@ -42,6 +42,26 @@ def tiny_model(small_params, scene_assets, tmp_path_factory):
     return params, root / "run" / "best_model.zip"
 
 
+def test_a_path_that_is_no_saved_agent_gets_one_line_with_the_fix(tmp_path):
+    """Regression: a truncated or foreign file, a zip without an agent's contents, or the run folder instead of its
+    .zip ended in SB3's ValueError, KeyError or an IsADirectoryError traceback."""
+    import zipfile
+
+    from dqpipe.errors import AssetError
+    from dqpipe.learn.agent import load_agent
+
+    garbage = tmp_path / "garbage.zip"
+    garbage.write_bytes(b"not a zip")
+    hollow = tmp_path / "hollow.zip"
+    with zipfile.ZipFile(hollow, "w") as archive:
+        archive.writestr("data", "{}")
+    for path in (garbage, hollow):
+        with pytest.raises(AssetError, match=f"model {path} is not a saved agent .*: re-run the stage that wrote it"):
+            load_agent(path, 32)
+    with pytest.raises(AssetError, match="is a folder: give the .zip inside it"):
+        load_agent(tmp_path, 32)
+
+
 def test_a_model_of_another_image_size_gets_one_line_with_the_fix(short_episode_params, scene_assets, tmp_path):
     # A 32 px model evaluated under 48 px params failed deep in SB3's predict with a traceback.
     env = ReachEnv(params=short_episode_params, object_ids=short_episode_params.objects.train,

@@ -28,7 +28,9 @@ Load a saved model with ``ImageSAC.load`` (not ``SAC.load``, whose ``train`` doe
 from __future__ import annotations
 
 import copy
+import pickle
 import threading
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -44,7 +46,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from torch.nn import functional as F
 
 from dqpipe.config import SacParams
-from dqpipe.errors import ConfigError
+from dqpipe.errors import AssetError, ConfigError
 from dqpipe.learn.buffer import CompactDictReplayBuffer, check_buffer_fits
 from dqpipe.learn.compute import resolve_precision
 from dqpipe.learn.encoder import DEFAULT_KERNEL_SIZES, DEFAULT_STRIDES
@@ -493,8 +495,15 @@ def load_agent(path: str | Path, camera_resolution: int, device: str = "cpu") ->
     """A saved ``ImageSAC`` (e.g. ``models/finetune/best_model.zip``), checked against the scene it will see: its
     images are ``camera_resolution`` pixels square (``params.scene.camera_resolution``), or a ``ConfigError`` naming
     the fix (a model's input size is fixed when it is trained). The caller checks that ``path`` exists, with its own
-    hint for making one."""
-    model = ImageSAC.load(str(path), device=device)
+    hint for making one; a path that is not a saved agent (a folder, a truncated or foreign file) is an ``AssetError``."""
+    if Path(path).is_dir():
+        raise AssetError(f"model {path} is a folder: give the .zip inside it (e.g. {Path(path) / 'best_model.zip'})")
+    try:
+        model = ImageSAC.load(str(path), device=device)
+    except (ValueError, KeyError, EOFError, RuntimeError, zipfile.BadZipFile, pickle.UnpicklingError) as exc:
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise AssetError(f"model {path} is not a saved agent ({reason}): re-run the stage that wrote it "
+                         f"(`dvc repro finetune --force` for models/finetune/)") from None
     resolution_seen = model.observation_space["images"].shape[-1]
     if resolution_seen != camera_resolution:
         raise ConfigError(f"model {path} sees {resolution_seen} px images but scene.camera_resolution is "
