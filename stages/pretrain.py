@@ -1,4 +1,4 @@
-"""DVC stage `pretrain`: SAC on the reach env with the single pre-training object."""
+"""DVC stage `pretrain`: SAC on the reach env with the pre-training object(s), `objects.pretrain`."""
 
 from dqpipe.cli import run_stage
 from dqpipe.config import Params
@@ -16,4 +16,4 @@ def main(params: Params, paths) -> None:
 
 
 if __name__ == "__main__":
-    raise SystemExit(run_stage(main, PATHS, "Pre-train SAC on one object."))
+    raise SystemExit(run_stage(main, PATHS, "Pre-train SAC on the objects.pretrain objects."))
