@@ -128,3 +128,99 @@ def test_the_worker_count_is_a_top_level_param_and_the_old_place_says_where_it_w
     assert "\n" not in str(info.value)
     with pytest.raises(ConfigError, match=r"workers=-1 must be >= 0"):
         params_from_dict(with_change("workers", -1))
+
+
+def test_exponent_floats_that_pyyaml_reads_as_text_are_those_floats(tmp_path):
+    """Regression: `learning_rate: 3e-4` (and DVC's own `-S sac.learning_rate=1e-5`, written `1e-05`) is text to
+    PyYAML (YAML 1.1) and was refused as `must be a number, got '3e-4'`; YAML 1.2 and DVC read the float."""
+    text = (ROOT / "params.yaml").read_text()
+    text = text.replace("learning_rate: 0.0003", "learning_rate: 3e-4").replace("improvement_tolerance: 1.0e-4",
+                                                                                 "improvement_tolerance: 1e-05")
+    (tmp_path / "params.yaml").write_text(text)
+    params = load_params(tmp_path / "params.yaml")
+    assert params.sac.learning_rate == 3e-4 and params.reward_params.improvement_tolerance == 1e-5
+    assert params_from_dict(with_change("evaluate.success_thresholds_m", ["1e-2", 0.02])).evaluate.success_thresholds_m == (0.01, 0.02)
+    with pytest.raises(ConfigError, match=r"sac.learning_rate must be a number, got '3e-4x'"):
+        params_from_dict(with_change("sac.learning_rate", "3e-4x"))
+    with pytest.raises(ConfigError, match=r"sac.buffer_size must be an integer, got '1e5'"):
+        params_from_dict(with_change("sac.buffer_size", "1e5"))  # an int param stays an integer
+
+
+def test_an_empty_list_param_says_to_write_brackets():
+    """Regression: `held_out:` with nothing after it (null) said `must be a list, got None`."""
+    with pytest.raises(ConfigError, match=r"objects.held_out is empty \(null\): write \[\] for none") as info:
+        params_from_dict(with_change("objects.held_out", None))
+    assert "\n" not in str(info.value)
+    assert params_from_dict(with_change("objects.held_out", [])).objects.held_out == ()
+
+
+def test_number_keys_beside_text_keys_are_unknown_parameters():
+    """Regression: `1: a` beside `foo: b` made sorted() raise TypeError."""
+    with pytest.raises(ConfigError, match=r"unknown parameter 1: valid keys are seed"):
+        params_from_dict({1: "a", "foo": "b"})
+    data = copy.deepcopy(BASE)
+    data["sac"][2] = "x"
+    data["sac"]["typo"] = 1
+    with pytest.raises(ConfigError, match=r"unknown parameter sac.2: valid keys are learning_rate"):
+        params_from_dict(data)
+
+
+@pytest.mark.parametrize("old, new, key", [
+    ("seed: 1 ", "seed: 1\nseed: 2 ", "seed"),  # top level
+    ("  gamma: 0.99\n", "  gamma: 0.99\n  gamma: 0.95\n", "gamma"),  # inside the sac section
+])
+def test_a_key_given_twice_is_refused_with_its_line(tmp_path, old, new, key):
+    """Regression: PyYAML kept the last of two equal keys silently (the first looked set and did nothing)."""
+    text = (ROOT / "params.yaml").read_text()
+    assert text.count(old) == 1
+    text = text.replace(old, new)
+    path = tmp_path / "params.yaml"
+    path.write_text(text)
+    second = [i for i, line in enumerate(text.splitlines(), 1) if line.strip().startswith(f"{key}:")][1]
+    with pytest.raises(ConfigError, match=rf"{path} line {second} repeats the key {key} .*delete one of them") as info:
+        load_params(path)
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"sac.gamma": 1.5}, r"sac.gamma=1.5 must be > 0 and <= 1"),
+        ({"sac.gamma": 0}, r"sac.gamma=0 must be > 0 and <= 1"),
+        ({"sac.tau": 2.0}, r"sac.tau=2.0 must be > 0 and <= 1"),
+        ({"env.min_tcp_height_m": 0.5}, r"env.min_tcp_height_m=0.5 must be below env.max_tcp_height_m=0.5 .*: lower"),
+        ({"env.workspace_low_xy_m": [-0.35, -0.1]},
+         r"env.workspace_low_xy_m=\[-0.35, -0.1\] must be below env.workspace_high_xy_m=\[0.35, -0.15\] in y: swap"),
+        ({"scene.depth_near_m": 2.0}, r"scene.depth_near_m=2.0 must be below scene.depth_far_m=2.0 .*: swap them"),
+        ({"scene.spawn_half_extent_m": [0.12, -0.1]}, r"scene.spawn_half_extent_m=\[0.12, -0.1\] must be >= 0"),
+        ({"evaluate.success_thresholds_m": [-0.01, 0.02]}, r"evaluate.success_thresholds_m=\[-0.01, 0.02\] must be > 0"),
+        ({"sac.learning_starts": 43500},
+         r"sac.learning_starts=43500 leaves pre-training \(pretrain.steps=43500\) no update: lower it below pretrain.steps"),
+        ({"finetune.warmup_steps": 16500}, r"finetune.warmup_steps=16500 leaves fine-tuning .* lower it below finetune.steps"),
+        ({"sac.buffer_size": 255}, r"sac.buffer_size=255 is below sac.batch_size=256 .*: raise sac.buffer_size or lower"),
+        ({"sac.buffer_size": 1, "sac.batch_size": 1, "finetune.warmup_steps": 1}, r"sac.buffer_size=1 must be >= 2"),
+    ],
+)
+def test_ranges_are_refused_with_the_fix(changes, message):
+    """Regression: each was accepted, then failed late (a camera's ValueError, the replay ring's) or trained
+    nonsense (no update at all, a discount above 1, a goal box with its floor above its ceiling)."""
+    data = copy.deepcopy(BASE)
+    for path, value in changes.items():
+        *parents, leaf = path.split(".")
+        node = data
+        for part in parents:
+            node = node[part]
+        node[leaf] = value
+    with pytest.raises(ConfigError, match=message) as info:
+        params_from_dict(data)
+    assert "\n" not in str(info.value)
+
+
+def test_range_bounds_themselves_are_valid():
+    """The edges of each range are accepted: gamma and tau 1, no spawn spread, one update per stage."""
+    data = copy.deepcopy(BASE)
+    data["sac"].update(gamma=1.0, tau=1.0, learning_starts=43499, buffer_size=256)
+    data["scene"]["spawn_half_extent_m"] = [0.0, 0.0]
+    data["finetune"]["warmup_steps"] = 16499
+    params = params_from_dict(data)
+    assert params.sac.gamma == 1.0 and params.sac.learning_starts == params.pretrain.steps - 1

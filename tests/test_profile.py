@@ -1,5 +1,6 @@
 """The CI profile only changes values of params that exist: same stages, same code paths."""
 
+import re
 import shutil
 from pathlib import Path
 
@@ -83,4 +84,93 @@ def test_params_with_applies_assignments_and_leaves_the_file(params_copy):
         params_with(params_copy, ["scene.new_knob=1"])
     with pytest.raises(ConfigError, match="use one of dq, euler"):
         params_with(params_copy, ["reward=typo"])
+    assert params_copy.read_text() == original
+
+
+def _main(params, *args, profiles=ROOT / "profiles"):
+    return main([*args, "--params", str(params), "--profiles", str(profiles)])
+
+
+def _one_error_line(capsys) -> str:
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: ") and "Traceback" not in err, err
+    return err
+
+
+def test_a_set_value_that_is_not_yaml_is_one_line(params_copy, capsys):
+    """Regression: `--set 'seed=[1'` raised yaml's parser error with its traceback."""
+    original = params_copy.read_text()
+    assert _main(params_copy, "--set", "seed=[1") == 2
+    assert "--set seed=[1: '[1' is not valid YAML" in _one_error_line(capsys)
+    assert params_copy.read_text() == original
+
+
+@pytest.mark.parametrize("case, message", [
+    ("params_not_yaml", r"params.yaml line 2 is not valid YAML: fix the syntax"),
+    ("params_missing", r"missing.yaml not found: run from the repository root or pass --params"),
+    ("params_key_twice", r"params.yaml line \d+ repeats the key seed \(YAML keeps only the last\): delete one of them"),
+    ("profile_not_yaml", r"bad.yaml line 2 is not valid YAML: fix the syntax"),
+    ("profile_a_list", r"profile .*bad.yaml must be a mapping of KEY: VALUE lines, got a list: write it as, e.g., seed: 2"),
+])
+def test_bad_files_are_one_line_naming_the_file(params_copy, tmp_path, capsys, case, message):
+    """Regression: each of these raised a traceback (ruamel's parser or DuplicateKeyError, FileNotFoundError,
+    PyYAML's parser, AttributeError on a list)."""
+    profiles = tmp_path / "profiles"
+    profiles.mkdir()
+    (profiles / "bad.yaml").write_text({"profile_not_yaml": "seed: [1\n", "profile_a_list": "- seed\n"}.get(case, "seed: 2\n"))
+    params = params_copy
+    if case == "params_not_yaml":
+        params.write_text("seed: [1\n")
+    elif case == "params_missing":
+        params = tmp_path / "missing.yaml"
+    elif case == "params_key_twice":
+        params.write_text(params.read_text() + "seed: 3\n")
+    before = params.read_text() if params.exists() else None
+    assert _main(params, "bad", profiles=profiles) == 2
+    assert re.search(message, _one_error_line(capsys))
+    assert (params.read_text() if params.exists() else None) == before
+    if case == "params_key_twice":  # the stages' loader refuses it too
+        with pytest.raises(ConfigError, match="repeats the key seed"):
+            load_params(params)
+
+
+@pytest.mark.parametrize("assignment, message", [
+    ("seed.x=1", "--set seed.x: seed is a value, not a section: write --set seed=VALUE"),
+    ("objects.train.0=025_mug",
+     "--set objects.train.0: objects.train is a list, not a section: write --set 'objects.train=[a, b]'"),
+    ("sac=1", "--set sac: sac is a section, not a value: write --set sac.KEY=VALUE"),
+])
+def test_a_set_into_a_value_or_a_list_names_the_form_to_write(params_copy, capsys, assignment, message):
+    """Regression: these said `profile key ... is a mapping but params.yaml has a value there` (inverted, no fix)."""
+    original = params_copy.read_text()
+    assert _main(params_copy, "--set", assignment) == 2
+    assert message in _one_error_line(capsys)
+    assert params_copy.read_text() == original
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        params_with(params_copy, [assignment])
+
+
+def test_a_profile_section_over_a_value_names_the_profile(params_copy, tmp_path):
+    profile = tmp_path / "odd.yaml"
+    profile.write_text("seed:\n  x: 1\n")
+    with pytest.raises(ConfigError, match=rf"profile {re.escape(str(profile))}: key seed: seed is a value, not a "
+                                          r"section: write seed: VALUE"):
+        apply_profile(profile, params_copy)
+
+
+def test_an_exponent_float_set_is_written_as_the_float(params_copy):
+    """`--set sac.learning_rate=3e-4` is text to PyYAML: written as 0.0003, which YAML 1.1, 1.2 and DVC all read."""
+    assert _main(params_copy, "--set", "sac.learning_rate=3e-4") == 0
+    assert "  learning_rate: 0.0003" in params_copy.read_text().splitlines()
+    assert load_params(params_copy).sac.learning_rate == 3e-4
+    assert params_with(params_copy, ["sac.learning_rate=1e-5"]).sac.learning_rate == 1e-5
+
+
+def test_nothing_to_apply_is_a_usage_error(params_copy, capsys):
+    """Regression: no profile and no --set said `applied the assignments` and exited 0."""
+    original = params_copy.read_text()
+    assert _main(params_copy) == 2
+    captured = capsys.readouterr()
+    assert "applied" not in captured.out
+    assert captured.err.count("\n") == 1 and "name a profile" in captured.err and "--set KEY=VALUE" in captured.err
     assert params_copy.read_text() == original

@@ -9,6 +9,7 @@ Units: metres, radians, kilograms, seconds.
 from __future__ import annotations
 
 import dataclasses
+import re
 import types
 import typing
 from pathlib import Path
@@ -36,6 +37,15 @@ def _positive(value: float) -> str | None:
 
 def _non_negative(value: float) -> str | None:
     return None if value >= 0 else "must be >= 0"
+
+
+def _fraction(value: float) -> str | None:
+    return None if 0 < value <= 1 else "must be > 0 and <= 1"
+
+
+def _at_least_two(value: int) -> str | None:
+    # The replay ring keeps a transition's next observation in the following slot (dqpipe.learn.buffer).
+    return None if value >= 2 else "must be >= 2 (the replay ring needs a slot for the next observation)"
 
 
 def _check(validator):
@@ -84,7 +94,7 @@ class SceneParams:
     table_top_z_m: float
     robot_base_xyz_m: tuple[float, float, float]
     spawn_center_xy_m: tuple[float, float]
-    spawn_half_extent_m: tuple[float, float]
+    spawn_half_extent_m: tuple[float, float] = dataclasses.field(metadata=_check(_non_negative))
     light_meshes: bool
     camera_resolution: int = dataclasses.field(metadata=_check(_positive))
     camera_fov_deg: float = dataclasses.field(metadata=_check(_positive))
@@ -141,12 +151,14 @@ class RewardParams:
 class SacParams:
     learning_rate: float = dataclasses.field(metadata=_check(_positive))
     batch_size: int = dataclasses.field(metadata=_check(_positive))
-    buffer_size: int = dataclasses.field(metadata=_check(_positive))
+    buffer_size: int = dataclasses.field(metadata=_check(_at_least_two))
     learning_starts: int = dataclasses.field(metadata=_check(_non_negative))
     train_freq: int = dataclasses.field(metadata=_check(_positive))
     gradient_steps: int = dataclasses.field(metadata=_check(_positive))
-    gamma: float = dataclasses.field(metadata=_check(_positive))
-    tau: float = dataclasses.field(metadata=_check(_positive))
+    gamma: float = dataclasses.field(metadata=_check(_fraction))
+    """The discount: above 1 the critic's targets grow without bound."""
+    tau: float = dataclasses.field(metadata=_check(_fraction))
+    """The target critics' Polyak step (1: a copy; above 1 they would overshoot the critics)."""
     device: Literal["auto", "cpu", "cuda"]
     features_dim: int = dataclasses.field(metadata=_check(_positive))
     encoder_channels: int = dataclasses.field(metadata=_check(_positive))
@@ -247,7 +259,7 @@ GRASP_BEFORE_PARAMS = GraspParams(close_seconds=2.5, lift_m=0.10, carry_speed_m_
 class EvaluateParams:
     episodes: int = dataclasses.field(metadata=_check(_positive))
     episode_seed: int = dataclasses.field(metadata=_check(_non_negative))
-    success_thresholds_m: tuple[float, ...]
+    success_thresholds_m: tuple[float, ...] = dataclasses.field(metadata=_check(_positive))
     success_threshold_rad: float = dataclasses.field(metadata=_check(_positive))
     blind_episodes: int = dataclasses.field(metadata=_check(_positive))
     """Training-distribution episodes (not the evaluation list) the blind baseline's fixed pose is fitted to."""
@@ -284,6 +296,17 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
+EXPONENT_FLOAT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
+"""A number in exponent form that YAML 1.2 reads as a float but PyYAML (YAML 1.1, what the stages load with) reads
+as text: ``3e-4``, ``1e5``, ``1.0e5``. DVC writes such floats itself (``dvc exp run -S sac.learning_rate=1e-5``
+leaves ``learning_rate: 1e-05``, which DVC tracks as the float), so a float param takes them as that float."""
+
+
+def exponent_float(value: Any) -> float | None:
+    """``value`` as a float if it is text in :data:`EXPONENT_FLOAT`'s form, else None."""
+    return float(value) if isinstance(value, str) and EXPONENT_FLOAT.fullmatch(value) else None
+
+
 def _coerce(value: Any, tp: Any, where: str) -> Any:
     """Check ``value`` against the annotation ``tp``; return it in the annotated form."""
     origin = get_origin(tp)
@@ -296,9 +319,12 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
         raise TypeError(f"unions are not supported in params ({where})")
     if origin is tuple:
         args = get_args(tp)
+        variable = len(args) == 2 and args[1] is Ellipsis
+        if value is None and variable:  # `key:` with nothing after it is null in YAML, not an empty list
+            raise ConfigError(f"{where} is empty (null): write [] for none, or list the values")
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where} must be a list, got {value!r}")
-        if len(args) == 2 and args[1] is Ellipsis:
+        if variable:
             return tuple(_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
         if len(value) != len(args):
             raise ConfigError(f"{where} must be a list of {len(args)} values, got {value!r}")
@@ -314,6 +340,9 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
             raise ConfigError(f"{where} must be an integer, got {value!r}")
         return value
     if tp is float:
+        if exponent_float(value) is not None:
+            # Unambiguous: the float YAML 1.2 and DVC read there, not text (PyYAML's YAML 1.1 wants 3.0e-4).
+            return exponent_float(value)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where} must be a number, got {value!r}")
         return float(value)
@@ -329,7 +358,7 @@ def _build(cls: type, data: Any, where: str) -> Any:
         raise ConfigError(f"{where or 'params'} must be a mapping, got {data!r}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
+    unknown = sorted(set(data) - set(fields), key=str)  # key=str: YAML keys may be numbers too (`1: a`)
     if unknown:
         raise ConfigError(
             f"unknown parameter {where + '.' if where else ''}{unknown[0]}: "
@@ -370,6 +399,7 @@ def params_from_dict(data: dict) -> Params:
     params = _build(Params, data, "")
     _check_objects(params.objects)
     _check_evaluate(params.evaluate)
+    _check_ranges(params)
     if params.finetune.warmup_steps < params.sac.batch_size:
         raise ConfigError(
             f"finetune.warmup_steps={params.finetune.warmup_steps} is below sac.batch_size={params.sac.batch_size} "
@@ -381,6 +411,31 @@ def params_from_dict(data: dict) -> Params:
             "does not have: set sac.encoder to aux or aux_only, or sac.aux_snapshots to 0"
         )
     return params
+
+
+def _check_ranges(params: Params) -> None:
+    """Params that bound one another: each range's low end below its high end, each stage with an update."""
+    env, scene, sac = params.env, params.scene, params.sac
+    if not env.min_tcp_height_m < env.max_tcp_height_m:  # the goal box's floor and ceiling (dqpipe.sim.robot)
+        raise ConfigError(f"env.min_tcp_height_m={env.min_tcp_height_m} must be below env.max_tcp_height_m="
+                          f"{env.max_tcp_height_m} (the TCP's floor and ceiling): lower the one or raise the other")
+    for axis, low, high in zip("xy", env.workspace_low_xy_m, env.workspace_high_xy_m):
+        if not low < high:
+            raise ConfigError(f"env.workspace_low_xy_m={list(env.workspace_low_xy_m)} must be below "
+                              f"env.workspace_high_xy_m={list(env.workspace_high_xy_m)} in {axis}: swap or widen them")
+    if not scene.depth_near_m < scene.depth_far_m:  # the cameras' clipping planes (dqpipe.sim.cameras)
+        raise ConfigError(f"scene.depth_near_m={scene.depth_near_m} must be below scene.depth_far_m={scene.depth_far_m} "
+                          "(the cameras' depth range): swap them")
+    # A stage's fresh agent updates only after its warm-up: at or past the stage's steps it would train nothing.
+    if sac.learning_starts >= params.pretrain.steps:
+        raise ConfigError(f"sac.learning_starts={sac.learning_starts} leaves pre-training (pretrain.steps="
+                          f"{params.pretrain.steps}) no update: lower it below pretrain.steps")
+    if params.finetune.warmup_steps >= params.finetune.steps:
+        raise ConfigError(f"finetune.warmup_steps={params.finetune.warmup_steps} leaves fine-tuning (finetune.steps="
+                          f"{params.finetune.steps}) no update: lower it below finetune.steps")
+    if sac.buffer_size < sac.batch_size:
+        raise ConfigError(f"sac.buffer_size={sac.buffer_size} is below sac.batch_size={sac.batch_size} (every batch "
+                          "would repeat the same transitions): raise sac.buffer_size or lower sac.batch_size")
 
 
 SUCCESS_RADIUS_M = 0.02
@@ -411,17 +466,57 @@ def _check_objects(objects: ObjectsParams) -> None:
         raise ConfigError(f"objects.held_out must not contain trained objects: remove {', '.join(overlap)}")
 
 
-def load_params(path: str | Path = "params.yaml") -> Params:
-    """Read and validate ``params.yaml``; raise ConfigError with a one-line fix on any problem."""
+class _DuplicateKey(yaml.YAMLError):
+    def __init__(self, key: Any, mark: Any):
+        super().__init__(f"duplicate key {key!r}")
+        self.key, self.mark = key, mark
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, refusing a key given twice in one mapping (``safe_load`` keeps the last silently,
+    so the first of two ``seed:`` lines would look set and do nothing)."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                continue  # `<<:` merges are meant to be overridden
+            key = self.construct_object(key_node, deep=deep)
+            try:
+                if key in seen:
+                    raise _DuplicateKey(key, key_node.start_mark)
+                seen.add(key)
+            except TypeError:
+                pass  # an unhashable key: the base loader refuses it with its own error
+        return super().construct_mapping(node, deep=deep)
+
+
+def load_yaml(path: str | Path) -> Any:
+    """Parse a YAML file as the stages read ``params.yaml`` (PyYAML, duplicate keys refused); any problem is a
+    ConfigError naming the file and the fix."""
     path = Path(path)
     try:
         text = path.read_text()
     except FileNotFoundError:
         raise ConfigError(f"{path} not found: run from the repository root or pass --params") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) else "not UTF-8 text"
+        raise ConfigError(f"{path} cannot be read ({reason}): pass a readable YAML file") from None
     try:
-        data = yaml.safe_load(text)
+        return yaml.load(text, Loader=_UniqueKeyLoader)
+    except _DuplicateKey as exc:
+        raise ConfigError(f"{path} line {exc.mark.line + 1} repeats the key {exc.key} (YAML keeps only the last): "
+                          "delete one of them") from None
     except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        line = f" line {mark.line + 1}" if mark else ""
-        raise ConfigError(f"{path}{line} is not valid YAML: fix the syntax") from None
-    return params_from_dict(data or {})
+        raise ConfigError(f"{path}{yaml_line(exc)} is not valid YAML: fix the syntax") from None
+
+
+def yaml_line(exc: Exception) -> str:
+    """`` line N`` where a YAML parser's error (PyYAML's or ruamel's) says where the problem is, else ``""``."""
+    mark = getattr(exc, "problem_mark", None)
+    return f" line {mark.line + 1}" if mark is not None else ""
+
+
+def load_params(path: str | Path = "params.yaml") -> Params:
+    """Read and validate ``params.yaml``; raise ConfigError with a one-line fix on any problem."""
+    return params_from_dict(load_yaml(path) or {})

@@ -15,24 +15,52 @@ from pathlib import Path
 
 import yaml
 from ruamel.yaml import YAML
+from ruamel.yaml import YAMLError as RoundTripError
 
 from dqpipe.cli import exit_status
-from dqpipe.config import Params, params_from_dict
-from dqpipe.errors import ConfigError
+from dqpipe.config import Params, exponent_float, load_yaml, params_from_dict, yaml_line
+from dqpipe.errors import ConfigError, DqpipeError
 from dqpipe.io import write_text_atomic
 
+SET = "--set"
 
-def merge_overrides(base: dict, overrides: dict, where: str = "") -> None:
-    """Recursively write ``overrides`` into ``base`` in place; unknown keys raise ConfigError."""
+
+def _first_leaf(path: str, value) -> str:
+    """``seed`` and ``{x: {y: 1}}`` as ``seed.x.y``: the key as it was written after ``--set``."""
+    while isinstance(value, dict) and value:
+        key, value = next(iter(value.items()))
+        path = f"{path}.{key}"
+    return path
+
+
+def merge_overrides(base: dict, overrides: dict, where: str = "", source: str = "profile") -> None:
+    """Recursively write ``overrides`` into ``base`` in place; unknown keys and a section where params.yaml has a
+    value (or the reverse) raise ConfigError. ``source``: ``--set`` or the profile's path, for the messages."""
+    assignment = source == SET
     for key, value in overrides.items():
         path = f"{where}.{key}" if where else str(key)
-        if key not in base:
-            raise ConfigError(f"profile key {path} is not in params.yaml: a profile may only change existing params")
-        if isinstance(value, dict):
-            if not isinstance(base[key], dict):
-                raise ConfigError(f"profile key {path} is a mapping but params.yaml has a value there")
-            merge_overrides(base[key], value, path)
+        if assignment:
+            label = f"--set {_first_leaf(path, value)}"
         else:
+            label = f"profile key {path}" if source == "profile" else f"profile {source}: key {path}"
+        if key not in base:
+            who = "--set" if assignment else "a profile"
+            raise ConfigError(f"{label} is not in params.yaml: {who} may only change existing params")
+        current = base[key]
+        if isinstance(value, dict):
+            if isinstance(current, list):
+                fix = f"--set '{path}=[a, b]'" if assignment else f"{key}: [a, b]"
+                raise ConfigError(f"{label}: {path} is a list, not a section: write {fix}")
+            if not isinstance(current, dict):
+                fix = f"--set {path}=VALUE" if assignment else f"{key}: VALUE"
+                raise ConfigError(f"{label}: {path} is a value, not a section: write {fix}")
+            merge_overrides(current, value, path, source)
+        elif isinstance(current, dict):
+            fix = f"--set {path}.KEY=VALUE" if assignment else f"its keys under {key}:"
+            raise ConfigError(f"{label}: {path} is a section, not a value: write {fix}")
+        else:
+            if isinstance(current, float) and exponent_float(value) is not None:
+                value = exponent_float(value)  # `3e-4` is text to PyYAML: written as the float it means
             base[key] = value
 
 
@@ -46,8 +74,21 @@ def parse_assignment(text: str) -> dict:
     *parents, leaf = key.split(".")
     for part in parents:
         node = node.setdefault(part, {})
-    node[leaf] = yaml.safe_load(value)
+    try:
+        node[leaf] = yaml.safe_load(value)
+    except yaml.YAMLError:
+        raise ConfigError(f"--set {text}: {value!r} is not valid YAML: close its brackets and quotes, "
+                          f"or quote it as text (--set {key}=\"'...'\")") from None
     return nested
+
+
+def _mapping(data, what: str) -> dict:
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{what} must be a mapping of KEY: VALUE lines, got a {type(data).__name__}: "
+                          "write it as, e.g., seed: 2")
+    return data
 
 
 def apply_profile(profile_path: Path | None | list[Path], params_path: Path, assignments: list[str] = ()) -> None:
@@ -60,15 +101,21 @@ def apply_profile(profile_path: Path | None | list[Path], params_path: Path, ass
         if not path.exists():
             names = ", ".join(sorted(p.stem for p in path.parent.glob("*.yaml"))) or "none"
             raise ConfigError(f"profile {path} not found: available profiles are {names}")
-        profiles.append(yaml.safe_load(path.read_text()) or {})
+        profiles.append((path, _mapping(load_yaml(path), f"profile {path}")))
+    # The stages' own parse first: a missing file, bad YAML or a repeated key is one line naming the file.
+    _mapping(load_yaml(params_path), str(params_path))
     round_trip = YAML()
     round_trip.preserve_quotes = True
     round_trip.indent(mapping=2, sequence=4, offset=2)
-    document = round_trip.load(params_path.read_text())
-    for overrides in profiles:
-        merge_overrides(document, overrides)
+    try:
+        document = round_trip.load(params_path.read_text())
+    except RoundTripError as exc:  # YAML 1.1 (the stages) and 1.2 (this editor) differ in a few corners
+        raise ConfigError(f"{params_path}{yaml_line(exc)} is YAML 1.1 but not 1.2, which this editor keeps comments with: "
+                          "fix that line") from None
+    for path, overrides in profiles:
+        merge_overrides(document, overrides, source=str(path))
     for assignment in assignments:
-        merge_overrides(document, parse_assignment(assignment))
+        merge_overrides(document, parse_assignment(assignment), source=SET)
     buffer = io.StringIO()
     round_trip.dump(document, buffer)
     text = buffer.getvalue()
@@ -79,9 +126,9 @@ def apply_profile(profile_path: Path | None | list[Path], params_path: Path, ass
 def params_with(params_path: Path, assignments: list[str] = ()) -> Params:
     """``params_path``'s params with ``KEY=VALUE`` assignments applied, validated, the file left untouched
     (for benchmarks that try a param without editing params.yaml)."""
-    document = yaml.safe_load(params_path.read_text()) or {}
+    document = _mapping(load_yaml(params_path), str(params_path))
     for assignment in assignments:
-        merge_overrides(document, parse_assignment(assignment))
+        merge_overrides(document, parse_assignment(assignment), source=SET)
     return params_from_dict(document)
 
 
@@ -95,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     def apply() -> None:
+        if not args.names and not args.set:  # a usage error (exit 2), not a silent "applied"
+            raise DqpipeError("nothing to apply: name a profile (e.g. python -m dqpipe.profile ci) or give --set KEY=VALUE")
         apply_profile([args.profiles / f"{name}.yaml" for name in args.names], args.params, args.set)
         what = f"profile {' + '.join(args.names)}" if args.names else "the assignments"
         print(f"applied {what} to {args.params} (undo: git checkout {args.params})")
