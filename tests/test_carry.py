@@ -239,3 +239,17 @@ def test_pack_compresses_without_the_xz_program_too(checkout, tmp_path, monkeypa
         names = tar.getnames()
     assert sorted(names) == sorted([f"clone/{rel}" for rel in expected] + [f"log/{NAME}.log"])
     assert manifest["files"] == len(expected)
+
+
+@pytest.mark.parametrize("text", ['{"sta', "{}", "[1]", '{"stage": "pretrain", "sha256": 1, "commit": "c", "packed_at": "now"}'])
+def test_a_damaged_manifest_is_one_line_naming_it_and_the_fix(tmp_path, capsys, text):
+    carry = tmp_path / "results" / "paper-budget" / "unfinished"
+    carry.mkdir(parents=True)
+    (carry / f"{NAME}.json").write_text(text)
+    args = ["--runs-dir", str(tmp_path / "runs"), "--results-root", str(tmp_path / "results")]
+    assert main([*args, "restore", NAME, "--fresh"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: ") and f"{carry}/{NAME}.json" in err
+    assert f"git checkout -- {carry}/{NAME}.json" in err and f"{NAME}.tar.xz" in err
+    with pytest.raises(CarryError):
+        restore(tmp_path / "runs" / NAME, carry, fresh=False)

@@ -579,3 +579,84 @@ def test_welch_p_of_a_constant_sample_is_quiet():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert welch_p([0.02, 0.02], [0.12, 0.08]) == pytest.approx(0.156, abs=0.001)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Bad input: one line that names the file and the fix, and nothing written.
+
+def _one_error_line(capsys) -> str:
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: ") and "Traceback" not in err, err
+    return err
+
+
+@pytest.mark.parametrize("window", ["0", "-3", "x"])
+def test_aggregate_refuses_a_window_below_one_episode_before_reading_anything(tmp_path, capsys, window):
+    run = write_run(tmp_path / "run")
+    out = tmp_path / "aggregate"
+    with pytest.raises(SystemExit) as info:
+        main(["aggregate", "--runs", str(run), "--out", str(out), "--window", window])
+    assert info.value.code == 2
+    assert "argument --window" in capsys.readouterr().err and not out.exists()
+
+
+def test_aggregate_refuses_an_unknown_reward_form_naming_the_known_ones(tmp_path, capsys):
+    from dqpipe.config import REWARD_FORMS
+
+    run = write_run(tmp_path / "run")
+    out = tmp_path / "aggregate"
+    with pytest.raises(SystemExit) as info:
+        main(["aggregate", "--runs", str(run), "--out", str(out), "--reward-form", "eq99"])
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and "argument --reward-form" in err and all(f in err for f in REWARD_FORMS)
+    assert "no evaluated runs" not in err and not out.exists()
+
+
+@pytest.mark.parametrize("text", ["seed: [1\nreward: dq\n", "- 1\n- 2\n"])
+def test_a_run_s_malformed_params_yaml_is_one_line_naming_it(tmp_path, capsys, text):
+    run = write_run(tmp_path / "run")
+    (run / "params.yaml").write_text(text)
+    out = tmp_path / "aggregate"
+    assert main(["aggregate", "--runs", str(run), "--out", str(out)]) == 2
+    err = _one_error_line(capsys)
+    assert f"{run}/params.yaml" in err and "restore it from git" in err and not out.exists()
+
+
+@pytest.mark.parametrize("row, bad", [("30,3,abc,10,x,0,0,0,0.3,0.5", "'abc'"), ("30,3", "None")])
+def test_a_non_numeric_metrics_cell_is_one_line_naming_the_file_line_and_column(tmp_path, row, bad):
+    run = write_run(tmp_path / "run")
+    episodes = run / "metrics" / "pretrain" / "episodes.csv"
+    lines = episodes.read_text().splitlines()
+    lines[3] = row  # the third episode: line 4 of the file
+    episodes.write_text("\n".join(lines) + "\n")
+    with pytest.raises(AssetError) as info:
+        read_training_curve(run / "metrics")
+    message = str(info.value)
+    assert "\n" not in message and f"{episodes} line 4, column 'return': {bad} is not a number" in message
+    assert "dvc repro pretrain" in message
+
+
+@pytest.mark.parametrize("text", ["[1, 2]", '{"workspace": {}}', '[{"rev": "x", "experiments": [1]}]',
+                                  '[{"rev": "x", "data": "y"}]', '[{"rev"'])
+def test_an_experiments_file_that_is_not_dvc_exp_show_json_is_one_line(tmp_path, capsys, text):
+    exp = tmp_path / "exp.json"
+    exp.write_text(text)
+    out = tmp_path / "aggregate"
+    assert main(["aggregate", "--experiments", str(exp), "--out", str(out)]) == 2
+    err = _one_error_line(capsys)
+    assert str(exp) in err and f"dvc exp show --json > {exp}" in err and not out.exists()
+
+
+@pytest.mark.parametrize("text", ["stages: [x\n  y: {\n", "- 1\n", "stages: [1, 2]\n", "stages:\n  evaluate: 3\n"])
+def test_a_malformed_lock_is_one_line_and_leaves_the_old_report(tmp_path, text):
+    run = write_run(tmp_path / "run")
+    out = tmp_path / "reports"
+    build_report(run / "metrics", out, PARAMS, repo_root=tmp_path)
+    before = (out / "report.md").read_text()
+    (run / "dvc.lock").write_text(text)
+    with pytest.raises(AssetError) as info:
+        build_report(run / "metrics", out, PARAMS, repo_root=tmp_path, lock_path=run / "dvc.lock")
+    message = str(info.value)
+    assert "\n" not in message and f"{run}/dvc.lock" in message and "git checkout --" in message
+    assert (out / "report.md").read_text() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["reports", "run"]  # no temp folder left behind

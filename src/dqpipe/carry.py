@@ -210,8 +210,9 @@ def pack(clone: Path, out_dir: Path, results_runs: Path, preset: int = 6) -> dic
     if progress.state == "not started":
         raise NothingToCarry(f"{name} has no checkpoint or finished stage yet: nothing to carry (delete runs/{name})")
     archive, manifest_path = out_dir / f"{name}.tar.xz", out_dir / f"{name}.json"
-    if manifest_path.exists():
-        if _marker(clone) != json.loads(manifest_path.read_text())["sha256"]:
+    carried = _manifest(out_dir, name)
+    if carried is not None:
+        if _marker(clone) != carried["sha256"]:
             raise CarryError(f"{manifest_path} holds another state of {name} than runs/{name} descends from: "
                              f"delete it (git rm) to carry runs/{name} instead, or delete runs/{name} and restore it")
     files = carried_files(clone)
@@ -242,9 +243,27 @@ def pack(clone: Path, out_dir: Path, results_runs: Path, preset: int = 6) -> dic
     return manifest
 
 
+# What restore reads of a manifest (pack writes them all; "stage" is None for a run between stages).
+MANIFEST_TEXT_KEYS = ("sha256", "commit", "packed_at")
+
+
 def _manifest(out_dir: Path, name: str) -> dict | None:
+    """``out_dir``/NAME.json as ``pack`` wrote it (None where no run of that name is carried); a CarryError naming
+    the file where it is not such a manifest (cut short, edited, a conflict left in it)."""
     path = out_dir / f"{name}.json"
-    return json.loads(path.read_text()) if path.exists() else None
+    if not path.exists():
+        return None
+    fix = (f"check it out again (git checkout -- {path}), or delete it and {out_dir}/{name}.tar.xz (git rm) to "
+           "start the run afresh")
+    try:
+        manifest = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise CarryError(f"{path} is not valid JSON: {fix}") from None
+    if not isinstance(manifest, dict) or "stage" not in manifest or not all(
+            isinstance(manifest.get(key), str) for key in MANIFEST_TEXT_KEYS):
+        raise CarryError(f"{path} is not a manifest of `python -m dqpipe.carry pack` (it needs stage, "
+                         f"{', '.join(MANIFEST_TEXT_KEYS)}): {fix}")
+    return manifest
 
 
 def restore(clone: Path, out_dir: Path, fresh: bool) -> dict | None:
@@ -337,7 +356,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "restore":
             manifest = restore(args.runs_dir / args.name, out_dir, args.fresh)
             if manifest is not None:
-                print(f"carry: runs/{args.name} continues from the carried {manifest['state']}")
+                print(f"carry: runs/{args.name} continues from the carried {manifest.get('state', manifest['stage'])}")
         else:
             for path in finish(args.name, out_dir):
                 print(f"carry: {args.name} finished: deleted {path} (commit its removal with the run)")

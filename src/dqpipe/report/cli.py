@@ -3,15 +3,25 @@
 from __future__ import annotations
 
 import argparse
-import json
 from collections.abc import Sequence
 from pathlib import Path
 
 from dqpipe.cli import exit_status
-from dqpipe.errors import DqpipeError
+from dqpipe.config import REWARD_FORMS
 from dqpipe.report.aggregate import build_aggregate, write_run_table
-from dqpipe.report.inputs import load_run, runs_from_exp_show
+from dqpipe.report.inputs import load_run, read_exp_show, runs_from_exp_show
 from dqpipe.report.per_object import METRICS, SPLITS, per_object_markdown
+
+
+def _window(text: str) -> int:
+    """``--window``: episodes in the rolling mean, a whole number >= 1 (checked here, before any run is read)."""
+    try:
+        window = int(text)
+    except ValueError:
+        window = 0
+    if window < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of episodes: pass a whole number >= 1, e.g. 20")
+    return window
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -24,10 +34,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     agg.add_argument("--runs", nargs="*", default=[], type=Path, help="run folders, each holding metrics/ and params.yaml")
     agg.add_argument("--experiments", type=Path, help="output of `dvc exp show --json` (Table III only: no curves)")
     agg.add_argument("--out", type=Path, default=Path("reports/aggregate"))
-    agg.add_argument("--window", type=int, default=20, help="episodes in the rolling mean of Fig. 3")
+    agg.add_argument("--window", type=_window, default=20, help="episodes in the rolling mean of Fig. 3")
     agg.add_argument("--band", choices=("minmax", "std"), default="minmax", help="band over seeds in Fig. 3")
     agg.add_argument("--videos", type=Path, help="a folder of evaluation GIFs (python -m dqpipe.video) to link from the report")
-    agg.add_argument("--reward-form", help="aggregate only the runs of this reward form (eq9 | progress)")
+    agg.add_argument("--reward-form", choices=REWARD_FORMS, help="aggregate only the runs of this reward form")
     tab = sub.add_parser("table", help="one row per run: errors beside blind, shuffled images and validation")
     tab.add_argument("--runs", nargs="+", type=Path, required=True, help="run folders, each holding metrics/ and params.yaml")
     tab.add_argument("--out", type=Path, required=True, help="the CSV to write")
@@ -50,11 +60,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     def aggregate() -> None:
         runs = [load_run(d) for d in args.runs]
         if args.experiments is not None:
-            try:
-                exp_show = json.loads(args.experiments.read_text())
-            except (FileNotFoundError, json.JSONDecodeError):
-                raise DqpipeError(f"{args.experiments} is not readable JSON: write it with `dvc exp show --json > {args.experiments}`") from None
-            runs += runs_from_exp_show(exp_show)
+            runs += runs_from_exp_show(read_exp_show(args.experiments))
         if args.reward_form is not None:
             runs = [r for r in runs if r.reward_form == args.reward_form]
         path = build_aggregate(runs, args.out, smoothing_window=args.window, band=args.band, videos_dir=args.videos)

@@ -13,6 +13,7 @@ import numpy as np
 import yaml
 
 from dqpipe.compute_record import merge
+from dqpipe.config import yaml_line
 from dqpipe.errors import AssetError
 
 TRAINING_STAGES = ("pretrain", "finetune")
@@ -97,10 +98,21 @@ def read_csv_columns(path: Path, stage: str, numeric: Sequence[str]) -> dict[str
             header = reader.fieldnames or []
     except FileNotFoundError:
         raise missing_file(path, stage) from None
+    except (UnicodeDecodeError, csv.Error):
+        raise AssetError(f"{path} is not a readable CSV: re-run `dvc repro {stage}` (or restore the file)") from None
     absent = [c for c in numeric if c not in header]
     if absent:
         raise AssetError(f"{path} has no column {absent[0]!r}: re-run `dvc repro {stage}`")
-    return {c: np.array([float(r[c]) for r in rows], dtype=np.float64) for c in numeric}
+    columns = {c: np.empty(len(rows), dtype=np.float64) for c in numeric}
+    for i, row in enumerate(rows):
+        for c in numeric:
+            try:
+                columns[c][i] = float(row[c])
+            except (TypeError, ValueError):  # TypeError: a row cut short (the cell is None)
+                # Line i + 2: the header is line 1 (the stages write no multi-line cells).
+                raise AssetError(f"{path} line {i + 2}, column {c!r}: {row[c]!r} is not a number: re-run "
+                                 f"`dvc repro {stage}` (or restore the file)") from None
+    return columns
 
 
 @dataclasses.dataclass(frozen=True)
@@ -184,11 +196,24 @@ class RunFiles:
     summaries: tuple[dict | None, ...]
 
 
+def read_run_params(path: Path) -> dict:
+    """A run folder's ``params.yaml`` as a mapping ({} where absent); AssetError where it is not one."""
+    path = Path(path)
+    if not path.exists():
+        return {}
+    fix = f"restore it from git, or copy it from the run's clone (runs/{path.parent.name}/params.yaml)"
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise AssetError(f"{path} is not valid YAML{yaml_line(exc)}: {fix}") from None
+    if not isinstance(raw, Mapping):
+        raise AssetError(f"{path} holds a {type(raw).__name__}, not the params mapping: {fix}")
+    return raw
+
+
 def read_run_files(run_dir: Path) -> RunFiles:
     run_dir = Path(run_dir)
-    raw = {}
-    if (run_dir / "params.yaml").exists():
-        raw = yaml.safe_load((run_dir / "params.yaml").read_text()) or {}
+    raw = read_run_params(run_dir / "params.yaml")
     summaries = tuple(read_json(run_dir / p, p) if (run_dir / p).exists() else None for p in TRAINING_SUMMARIES)
     return RunFiles(eval=read_evaluation(run_dir / "metrics"), params=raw, summaries=summaries)
 
@@ -212,6 +237,38 @@ def load_run(run_dir: Path) -> RunMetrics:
 def _file_data(files: Mapping | None, path: str) -> dict | None:
     entry = (files or {}).get(path) or {}
     return entry.get("data") if isinstance(entry, Mapping) else None
+
+
+def _is_exp_show(exp_show) -> bool:
+    """Whether parsed JSON has the shape :func:`runs_from_exp_show` reads: a list of revision mappings (each
+    ``data`` null or a mapping), each ``experiments`` null or a list of range mappings whose ``revs`` are null or
+    a list of revision mappings."""
+    def mappings(items) -> bool:
+        return items is None or isinstance(items, list) and all(isinstance(i, Mapping) for i in items)
+
+    def revisions(items) -> bool:
+        return mappings(items) and all(r.get("data") is None or isinstance(r["data"], Mapping) for r in items or ())
+
+    if not isinstance(exp_show, list) or not revisions(exp_show):
+        return False
+    ranges = [top.get("experiments") for top in exp_show]
+    return all(mappings(r) for r in ranges) and all(revisions(e.get("revs")) for r in ranges for e in r or ())
+
+
+def read_exp_show(path: Path) -> list[Mapping]:
+    """The revisions in a ``dvc exp show --json`` file (for :func:`runs_from_exp_show`); AssetError, naming the
+    command that writes it, where the file is missing, not JSON or not that command's output."""
+    path = Path(path)
+    fix = f"write it with `dvc exp show --json > {path}`"
+    try:
+        exp_show = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise AssetError(f"{path} not found: {fix}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise AssetError(f"{path} is not readable JSON: {fix}") from None
+    if not _is_exp_show(exp_show):
+        raise AssetError(f"{path} is not `dvc exp show --json` output (a list of revisions): {fix}")
+    return exp_show
 
 
 def runs_from_exp_show(exp_show: Sequence[Mapping], eval_path: str = "metrics/eval.json") -> list[RunMetrics]:

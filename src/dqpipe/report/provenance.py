@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import hashlib
 import subprocess
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import yaml
+
+from dqpipe.config import yaml_line
+from dqpipe.errors import AssetError
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -49,13 +52,22 @@ def lock_hashes(lock_path: Path, eval_json: Path, wanted: Sequence[str] = ("mode
     lock_path = Path(lock_path)
     if not lock_path.exists():
         return []
-    stages_ = (yaml.safe_load(lock_path.read_text()) or {}).get("stages") or {}
+    # Read before the report writes anything: a bad lock leaves the old report as it was.
+    fix = f"restore it (git checkout -- {lock_path}), or pass --lock another lock file"
+    try:
+        lock = yaml.safe_load(lock_path.read_text()) or {}
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise AssetError(f"{lock_path} is not valid YAML{yaml_line(exc)}: {fix}") from None
+    stages_ = (lock.get("stages") or {}) if isinstance(lock, Mapping) else None
+    if not isinstance(stages_, Mapping) or not all(isinstance(s, Mapping) for s in stages_.values() if s):
+        raise AssetError(f"{lock_path} is not a DVC lock file (no stages mapping): {fix}")
     candidates = [("evaluate", role) for role in ("deps", "outs")]
     candidates += [(name, "outs") for name in stages_ if name != "evaluate"]
     found = []
     for path in wanted:
         for stage, role in candidates:
-            item = next((i for i in (stages_.get(stage) or {}).get(role) or () if i.get("path") == path), None)
+            items = (stages_.get(stage) or {}).get(role) or ()
+            item = next((i for i in items if isinstance(i, Mapping) and i.get("path") == path), None)
             if item is None:
                 continue
             matches = None
