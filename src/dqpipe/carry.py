@@ -19,9 +19,9 @@ Which state of a run a clone holds: ``.git/dqpipe-carried`` in the clone records
 was last packed into or restored from. A clone and an archive of one lineage share it; anything else is two states
 of one run, and ``restore`` refuses in one line that names both.
 
-    python -m dqpipe.carry pack [NAME ...] [--runs-dir runs] [--budget paper]   # after scripts/grid-stop
-    python -m dqpipe.carry restore NAME --budget paper [--fresh]                # scripts/clone-run
-    python -m dqpipe.carry finish NAME --budget paper                           # scripts/clone-run
+    python -m dqpipe.carry [--budget paper] [--runs-dir runs] pack [NAME ...]   # after scripts/grid-stop
+    python -m dqpipe.carry --budget paper restore NAME [--fresh]                # scripts/clone-run
+    python -m dqpipe.carry --budget paper finish NAME                           # scripts/clone-run
 """
 
 from __future__ import annotations
