@@ -24,7 +24,7 @@ from dqpipe.config import load_params
 from dqpipe.errors import ConfigError
 from dqpipe.learn.agent import ImageSAC, make_agent
 from dqpipe.learn.buffer import CompactDictReplayBuffer, check_buffer_fits
-from dqpipe.learn.encoder import ImageEncoder, SpatialMoments
+from dqpipe.learn.encoder import ImageEncoder, SpatialMoments, smallest_image
 from dqpipe.learn.policy import (
     SharedEncoderSACPolicy,
     pose_from_frame,
@@ -211,6 +211,18 @@ def test_memory_guard_names_the_largest_buffer_that_fits():
     with pytest.raises(ConfigError, match=r"sac.encoder_channels=32 must be a multiple of the 3 cameras .*use 33"):
         _agent(env, encoder_pool="keypoints", encoder_channels=32)
     assert env.n_env_steps == 0  # refused before any env step
+
+
+def test_images_too_small_for_the_encoder_are_refused_naming_the_smallest_size():
+    """Regression: scene.camera_resolution=8 passed validation, then pre-training died in the encoder with a
+    ValueError traceback whose fix ("use fewer layers") names no param."""
+    assert smallest_image((4, 1, 1), (8, 3, 3), "flatten") == 24 and smallest_image((4, 1, 1), (8, 3, 3), "keypoints") == 32
+    for pool, resolution, needed in (("flatten", 16, 24), ("keypoints", 24, 32)):
+        env = PointReachEnv(image_shape=(6, resolution, resolution))
+        with pytest.raises(ConfigError, match=rf"scene.camera_resolution={resolution} is too small .* use at least {needed}$"):
+            _agent(env, encoder_pool=pool, encoder_channels=33)
+        assert env.n_env_steps == 0
+    _agent(PointReachEnv(image_shape=(6, 24, 24)))  # the smallest size itself is enough
 
 
 # -- encoder and augmentation -----------------------------------------------------------------------

@@ -49,7 +49,7 @@ from dqpipe.config import SacParams
 from dqpipe.errors import AssetError, ConfigError
 from dqpipe.learn.buffer import CompactDictReplayBuffer, check_buffer_fits
 from dqpipe.learn.compute import resolve_precision
-from dqpipe.learn.encoder import DEFAULT_KERNEL_SIZES, DEFAULT_STRIDES
+from dqpipe.learn.encoder import DEFAULT_KERNEL_SIZES, DEFAULT_STRIDES, smallest_image
 from dqpipe.learn.policy import (
     IMAGES_KEY,
     SharedEncoderSACPolicy,
@@ -441,6 +441,14 @@ def make_agent(
         raise ConfigError(
             f"sac.encoder_channels={sac.encoder_channels} must be a multiple of the {cameras} cameras with "
             f"sac.encoder_pool=keypoints (each camera has its own filters): use {cameras * round(sac.encoder_channels / cameras)}"
+        )
+    resolution = env.observation_space["images"].shape[-1]
+    needed = smallest_image(encoder_strides, encoder_kernel_sizes, sac.encoder_pool)
+    if resolution < needed:
+        raise ConfigError(
+            f"scene.camera_resolution={resolution} is too small for the encoder's convolutions (kernels "
+            f"{tuple(encoder_kernel_sizes)}, strides {tuple(encoder_strides)}, sac.encoder_pool={sac.encoder_pool}): "
+            f"use at least {needed}"
         )
     torch_device = get_device(sac.device)
     use_bf16 = resolve_precision(sac.precision, torch_device) == "bf16"

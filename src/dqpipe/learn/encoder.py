@@ -52,6 +52,16 @@ def conv_output_hw(
     return height, width
 
 
+def smallest_image(strides: Sequence[int], kernel_sizes: int | Sequence[int], pool: str) -> int:
+    """The smallest square image (pixels a side) whose conv maps keep the positions ``pool`` needs: 1 for
+    ``flatten``, 3 for ``keypoints`` (a spatial softmax over fewer says nothing of where)."""
+    positions = 3 if pool == "keypoints" else 1
+    size = 1
+    while min(conv_output_hw(size, size, strides, kernel_sizes)) < positions:
+        size += 1
+    return size
+
+
 class InputScaledConv2d(nn.Conv2d):
     """A Conv2d on ``input_scale · x``, with the scale folded into the weights (one tiny op instead of
     a full-resolution division of the images)."""
