@@ -6,6 +6,12 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
+from hypothesis import settings
+
+# No per-example deadline: under `-n auto` on 2 cores an example's time is the machine's load, not the code's, and a
+# deadline turned that into "Unreliable test timings" failures. Speed belongs in benchmarks/.
+settings.register_profile("dqpipe", deadline=None)
+settings.load_profile("dqpipe")
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENE_OBJECTS = ("061_foam_brick", "005_tomato_soup_can")

@@ -9,6 +9,7 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import dqpipe  # noqa: F401  (registers dqpipe/ReachUR5e-v0)
+from dqpipe import rewards
 from dqpipe.errors import ConfigError
 from dqpipe.task import EpisodeSpec
 
@@ -43,6 +44,35 @@ def test_gymnasium_and_sb3_env_checkers_pass(make_env, reward, reward_form, acti
     assert env.action_space.shape == ((6,) if action_space == "pose" else (3,))
     gym_check_env(env.unwrapped, skip_render_check=True)
     sb3_check_env(env.unwrapped, warn=False)
+
+
+@pytest.mark.parametrize("reward_form", ["eq9", "progress"])
+def test_each_step_pays_the_reward_of_its_measure_and_form_from_the_poses_it_reports(make_env, small_params,
+                                                                                      reward_form):
+    """The env's reward is rewards.reward of the chosen measure on the poses its info reports, step by step; and the
+    two measures pay differently on the same episode and actions (an env that ignored ``reward`` would not)."""
+    paid = {}
+    for name in ("dq", "euler"):
+        env = make_env(reward=name, reward_form=reward_form, max_steps=6)
+        _, info = env.reset(seed=5)
+        actions = np.random.default_rng(0).uniform(-1, 1, (6, *env.action_space.shape)).astype(np.float32)
+        measure = rewards.error_function(name)
+
+        def pose_error(info):
+            return measure(info["tcp_position"], info["tcp_quaternion_xyzw"], info["target_position"],
+                           info["target_quaternion_xyzw"])
+
+        previous, paid[name] = pose_error(info), []
+        for action in actions:
+            _, reward, _, _, info = env.step(action)
+            error = pose_error(info)
+            expected = rewards.reward(error, previous, small_params.reward_params, form=reward_form,
+                                      rotation_controlled=small_params.env.action_space == "pose",
+                                      table_contact=info["table_contact"])
+            assert reward == pytest.approx(expected, rel=1e-12, abs=1e-12)
+            previous = error
+            paid[name].append(reward)
+    assert not np.allclose(paid["dq"], paid["euler"])
 
 
 def test_observation_and_info_contract(make_env):

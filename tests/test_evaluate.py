@@ -32,7 +32,7 @@ def tiny_model(small_params, scene_assets, tmp_path_factory):
         scene=dataclasses.replace(p.scene, camera_resolution=24),
         env=dataclasses.replace(p.env, max_steps=6),
         sac=dataclasses.replace(p.sac, batch_size=8, buffer_size=200, learning_starts=12, torch_threads=1),
-        finetune=dataclasses.replace(p.finetune, steps=24, eval_every=24, eval_episodes=2),
+        finetune=dataclasses.replace(p.finetune, steps=24, eval_every=24, eval_episodes=2, warmup_steps=12),
         evaluate=dataclasses.replace(p.evaluate, episodes=4), workers=1,
         objects=dataclasses.replace(p.objects, held_out=()),
     )
@@ -112,6 +112,20 @@ def test_evaluation_writes_every_documented_key(tiny_model, scene_assets, tmp_pa
     for section in sections:
         equivalent = section["reach"]["angle_error_equivalent_rad"]["mean"]
         assert 0 <= equivalent <= section["reach"]["angle_error_rad"]["mean"] + 1e-9
+    # Every summary is its policy's own rows, recomputed here from the rows alone (a summary of the wrong policy's
+    # rows, or a success flag with its comparison turned round, would pass every check above).
+    located = {("agent", "train"): metrics, ("agent", "held_out"): metrics["held_out"],
+               ("oracle", "train"): metrics["oracle"], ("oracle", "held_out"): metrics["held_out"]["oracle"],
+               ("shuffled_images", "train"): metrics["ablation"]["shuffled_images"]}
+    located |= {(name, split): (metrics if split == "train" else metrics["held_out"])["baselines"][name]
+                for name in ("do_nothing", "blind") for split in ("train", "held_out")}
+    for (policy, split), section in located.items():
+        own = [r for r in rows if r["policy"] == policy and r["split"] == split]
+        assert len(own) == 4, (policy, split)
+        for key in ("linear_error_m", "angle_error_rad"):
+            assert section["reach"][key]["mean"] == pytest.approx(np.mean([r[key] for r in own])), (policy, split, key)
+        assert section["reach"]["success_20mm"] == np.mean([r["linear_error_m"] < 0.02 for r in own]), (policy, split)
+        assert section["grasp"]["success_rate"] == np.mean([bool(r["grasp_success"]) for r in own]), (policy, split)
     # The oracle is the reference: on the same episodes it is at least as close as this tiny agent.
     assert metrics["oracle"]["reach"]["linear_error_m"]["mean"] <= metrics["reach"]["linear_error_m"]["mean"]
     assert len(metrics["blind_pose"]["position_m"]) == 3 and len(metrics["blind_pose"]["quat_xyzw"]) == 4

@@ -15,18 +15,21 @@ from pathlib import Path
 import pytest
 import yaml
 
+from conftest import find_asset_mirror
 from dqpipe.assets.fetch import fetch_all, fetch_robotiq, fetch_ycb, mtl_textures
 from dqpipe.config import AssetsParams
 from dqpipe.errors import AssetError, ConfigError
 
-MIRROR = Path("/work/shared/assets")
+# The mirror as every other test finds it ($DQPIPE_ASSET_MIRROR, else shared/assets beside the checkout). Regression:
+# a fixed /work/shared/assets skipped the whole file wherever the mirror lay elsewhere, even under CI.
+MIRROR = find_asset_mirror() or Path("/nonexistent-asset-mirror")
 YCB_MIRROR_URL = f"file://{MIRROR}/ycb"
 ROBOTIQ_MIRROR_URL = f"file://{MIRROR}/robotiq"
 COMMIT = "45196f6558fe8ba9d89bc8a105396c68c3e7e892"
 REPO = Path(__file__).resolve().parents[1]
 OBJECTS = ("061_foam_brick", "037_scissors")  # the two smallest archives of the mirror
 
-pytestmark = pytest.mark.skipif(not MIRROR.is_dir(), reason="offline asset mirror not present")
+pytestmark = pytest.mark.usefixtures("asset_mirror")  # skips without the mirror, fails under CI
 
 
 def sha256(path: Path) -> str:

@@ -135,3 +135,51 @@ def test_eq9_punishes_standing_still_near_the_target_hardest():
     """Why Eq. 9 alone does not learn: a non-improving step costs most next to the target."""
     near, far = PoseError(0.05, 0.005), PoseError(2.0, 0.5)
     assert reward(near, near, PARAMS) < reward(far, far, PARAMS) < 0
+
+
+_errors = st.tuples(st.floats(0, np.pi), st.floats(0, 2.0))
+_steps = st.floats(-1e-3, 1e-3)
+
+
+@settings(max_examples=400, deadline=None)
+@given(_errors, _steps, _steps, st.booleans())
+def test_eq9_sign_is_both_errors_shrinking_by_more_than_the_tolerance(previous, step_theta, step_d, rotation_controlled):
+    """The sign rule, each error stepped on its own across the tolerance (a test that only moved both together
+    let a missing tolerance on one of them, or a θ condition always true, go unnoticed)."""
+    previous = PoseError(*previous)
+    error = PoseError(max(0.0, previous.theta + step_theta), max(0.0, previous.d + step_d))
+    tol = PARAMS.improvement_tolerance
+    theta_ok = (error.theta < previous.theta - tol) if rotation_controlled else (error.theta <= previous.theta + tol)
+    positive = theta_ok and error.d < previous.d - tol
+    r = reward(error, previous, PARAMS, rotation_controlled=rotation_controlled)
+    assert (r > 0) == positive
+    assert abs(r) == pytest.approx(3.0 * np.tanh(1.0 / (error.theta / np.pi + 3.5 * error.d)) if error.theta + error.d
+                                   else 3.0)
+
+
+def test_eq9_and_progress_values_worked_out_by_hand():
+    """η = 3, λr = 1/π, λd = 3.5: E(π/2, 0.1 m) = 0.5 + 0.35 = 0.85 and E(π, 0.2 m) = 1 + 0.7 = 1.7."""
+    near, far = PoseError(np.pi / 2, 0.1), PoseError(np.pi, 0.2)
+    assert reward(near, far, PARAMS) == pytest.approx(3.0 * np.tanh(1 / 0.85))
+    assert reward(far, near, PARAMS) == pytest.approx(-3.0 * np.tanh(1 / 1.7))
+    assert reward(near, far, PARAMS, form="progress") == pytest.approx(30.0 * (1.7 - 0.85))
+    assert weighted_error(near, PARAMS) == pytest.approx(0.85)
+
+
+_unit_quats = st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 0.1).map(
+    lambda q: np.array(q) / np.linalg.norm(q))
+_points = st.lists(st.floats(-1, 1), min_size=3, max_size=3).map(np.array)
+
+
+@settings(max_examples=200, deadline=None)
+@given(_points, _unit_quats, _points, _unit_quats, st.sampled_from([(1, 1), (1, -1), (-1, 1), (-1, -1)]))
+def test_both_measures_ignore_the_sign_of_either_quaternion_and_are_symmetric(p_tcp, q_tcp, p_target, q_target, signs):
+    """PyBullet may report either of q and −q for one orientation: no error measure may depend on which."""
+    for measure in (dq_error, euler_error):
+        base = measure(p_tcp, q_tcp, p_target, q_target)
+        flipped = measure(p_tcp, signs[0] * q_tcp, p_target, signs[1] * q_target)
+        assert flipped.theta == pytest.approx(base.theta, abs=1e-6) and flipped.d == pytest.approx(base.d, abs=1e-9)
+    forward, backward = dq_error(p_tcp, q_tcp, p_target, q_target), dq_error(p_target, q_target, p_tcp, q_tcp)
+    assert forward.theta == pytest.approx(backward.theta, abs=1e-6) and forward.d == pytest.approx(backward.d, abs=1e-9)
+    assert 0.0 <= forward.theta <= np.pi + 1e-9
+    assert forward.d == pytest.approx(0.5 * np.linalg.norm(p_tcp - p_target), abs=1e-9)  # dq's d: half the distance

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import re
 import shutil
-import time
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
@@ -179,34 +178,9 @@ def _visual_triangles(urdf: Path) -> int:
     return total
 
 
-def _render_three_cameras_s(urdf: Path, size: int = 84, repeats: int = 3) -> float:
-    """Best time (s) of rendering three size×size images of the robot with the CPU renderer."""
-    cid = p.connect(p.DIRECT)
-    try:
-        robot = p.loadURDF(str(urdf), useFixedBase=True, physicsClientId=cid)
-        for name, q in zip(ARM_JOINTS, [0.0, -1.3, 1.6, -1.9, -1.57, 0.0]):
-            j = [i for i in range(p.getNumJoints(robot, physicsClientId=cid))
-                 if p.getJointInfo(robot, i, physicsClientId=cid)[1].decode() == name][0]
-            p.resetJointState(robot, j, q, physicsClientId=cid)
-        proj = p.computeProjectionMatrixFOV(58, 1.0, 0.05, 3.0, physicsClientId=cid)
-        views = [p.computeViewMatrix(eye, [0.3, 0.0, 0.3], [0, 0, 1], physicsClientId=cid)
-                 for eye in ([1.2, 0, 0.6], [0.3, -1.2, 0.6], [0.3, 1.2, 0.8])]
-        best = float("inf")
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            for view in views:
-                p.getCameraImage(size, size, view, proj, renderer=p.ER_TINY_RENDERER, physicsClientId=cid)
-            best = min(best, time.perf_counter() - t0)
-        return best
-    finally:
-        p.disconnect(cid)
-
-
-def test_light_meshes_cut_triangles_and_render_time(light_dir, full_dir):
+def test_light_meshes_cut_triangles(light_dir, full_dir):
+    """The light meshes' point: far fewer triangles to render. What that saves in time is measured in
+    benchmarks/bench_render.py (``--meshes light full``), not asserted here: timings on a shared machine are noise."""
     light_tris = _visual_triangles(light_dir / "robot.urdf")
     full_tris = _visual_triangles(full_dir / "robot.urdf")
     assert light_tris * 5 < full_tris, (light_tris, full_tris)
-    light_s = _render_three_cameras_s(light_dir / "robot.urdf")
-    full_s = _render_three_cameras_s(full_dir / "robot.urdf")
-    print(f"visual triangles light {light_tris} full {full_tris}; 3x84² render light {light_s*1e3:.1f} ms full {full_s*1e3:.1f} ms")
-    assert light_s < 0.7 * full_s, (light_s, full_s)
