@@ -226,3 +226,39 @@ def test_the_state_ladder_on_the_footprint_splits_its_validation_by_the_home_tar
     assert table.returncode == 0, table.stderr
     rows = [line for line in table.stdout.splitlines() if line.startswith("| nearest") or line.startswith("| **nearest")]
     assert len(rows) == 2 and f"{final['angle_error_equivalent_rad']:.3f}" in rows[0]
+
+
+def test_euler_seam_counts_target_poses_that_the_raw_euler_angle_reads_as_2pi(scene_assets, tmp_path):
+    """The committed runs' rows and two oracle episodes in the env: every count within its total, and the seam
+    itself, a tool a hair either side of roll π, read ~2π by the raw Euler angle and ~0 once wrapped."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        from euler_seam import wrapped_euler_distance
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    from scipy.spatial.transform import Rotation
+
+    from dqpipe.euler import euler_distance
+
+    a, b = (Rotation.from_euler("xyz", [np.pi - 1e-3, 0, 0]).as_quat(), Rotation.from_euler("xyz", [-np.pi + 1e-3, 0, 0]).as_quat())
+    assert euler_distance(a, b) == pytest.approx(2 * np.pi - 2e-3) and wrapped_euler_distance(a, b) == pytest.approx(2e-3)
+    run = tmp_path / "run" / "metrics"
+    run.mkdir(parents=True)
+    header = "policy,split,angle_error_rad,euler_error_rad\n"
+    (run / "eval_episodes.csv").write_text(header + "oracle,train,0.0,6.28\noracle,train,0.0,0.0\noracle,held_out,0,6.28\n"
+                                           "agent,train,0.5,0.5\n")
+    objects = ",".join(scene_assets.object_ids)
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "euler_seam.py"), "--runs", str(tmp_path / "run"), "--episodes", "2",
+         "--scene-dir", str(scene_assets.scene_dir), "--objects-manifest", str(scene_assets.objects_manifest),
+         "--set", f"objects.pretrain={scene_assets.object_ids[0]}", f"objects.train=[{objects}]", "objects.held_out=[]",
+         "scene.camera_resolution=32", "env.max_steps=6"], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert result.returncode == 0, result.stderr[-2000:]
+    report = json.loads(result.stdout)
+    oracle = report["finished_runs"]["run"]["oracle"]
+    assert (oracle["episodes"], oracle["at_target"], oracle["at_target_reading_above_pi"]) == (2, 2, 1)  # train only
+    assert report["finished_runs"]["run"]["agent"]["at_target"] == 0
+    steps = report["oracle_in_the_env"]
+    assert steps["steps"] == 12
+    assert steps["steps_at_target_reading_above_pi"] <= steps["steps_at_target"] <= steps["steps"]
+    assert steps["steps_punished_raw_but_rewarded_wrapped"] <= min(steps["steps_punished_raw"], steps["steps_rewarded_wrapped"])

@@ -24,9 +24,9 @@ def euler_xyz_from_quat_xyzw(quat_xyzw) -> np.ndarray:
 def euler_distance(quat_a_xyzw, quat_b_xyzw) -> np.ndarray:
     """The baseline's angle error: L2 norm of the raw difference of the XYZ Euler angles, radians.
 
-    No wrapping ("without restrictions", as the paper compares): two nearly equal
-    orientations either side of ±π read as ~2π apart. This is the flaw the paper's
-    dual-quaternion reward avoids, kept here on purpose.
+    No wrapping (this project's reading of the paper's "without movement restrictions"): two nearly
+    equal orientations either side of ±π read as ~2π apart. The grasp target's roll is π, on that
+    seam, so a tool at its target reads ~0 or ~2π (``benchmarks/euler_seam.py`` counts how often).
     """
     delta = euler_xyz_from_quat_xyzw(quat_b_xyzw) - euler_xyz_from_quat_xyzw(quat_a_xyzw)
     return np.linalg.norm(delta, axis=-1)
