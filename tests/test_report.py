@@ -3,6 +3,7 @@
 import dataclasses
 import hashlib
 import json
+import math
 import re
 from pathlib import Path
 
@@ -579,6 +580,20 @@ def test_welch_p_of_a_constant_sample_is_quiet():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert welch_p([0.02, 0.02], [0.12, 0.08]) == pytest.approx(0.156, abs=0.001)
+        # Neither sample varies: the test has no spread to weigh the difference against (scipy said p = 0).
+        assert math.isnan(welch_p([0.02, 0.02, 0.02], [0.0, 0.0, 0.0]))
+
+
+def test_fig_4_bars_of_sections_without_an_episode_count_get_their_wilson_interval():
+    """eval.json's held-out and oracle sections hold no ``episodes`` of their own: their bars took a Wilson
+    interval over 0 episodes, i.e. none. Their count is their reach error's n."""
+    from dqpipe.report.figures import episode_count
+    from dqpipe.report.statistics import wilson_interval
+
+    held_out = {"reach": {"linear_error_m": {"mean": 0.1, "n": 50}}, "grasp": {"success_rate": 0.2}}
+    assert episode_count(held_out) == 50 and episode_count({"episodes": 4, **held_out}) == 4
+    low, high = wilson_interval(0.2, episode_count(held_out))
+    assert 0.1 < low < 0.2 < high < 0.35
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -123,6 +123,15 @@ def plot_table_iii(rows: Mapping[str, Mapping], path: Path) -> None:
     _save(fig, path)
 
 
+def episode_count(part: Mapping) -> int:
+    """The episodes a summary of ``eval.json`` stands on: its ``episodes`` (the top level, each object), else its
+    reach error's ``n`` (the held-out and oracle sections, which hold no count of their own); 0 if neither.
+    Regression: those sections' Wilson intervals were taken over 0 episodes, so their bars had no error bar."""
+    if "episodes" in part:
+        return int(part["episodes"])
+    return int(part.get("reach", {}).get("linear_error_m", {}).get("n", 0))
+
+
 def plot_grasp_success(metrics: Mapping, path: Path, *, confidence: float = 0.95) -> None:
     """Fig. 4: grasp success per object and overall, agent vs oracle; held-out objects in a second panel.
 
@@ -146,7 +155,7 @@ def plot_grasp_success(metrics: Mapping, path: Path, *, confidence: float = 0.95
             for label in labels:
                 part = source if label == "overall" else source.get("per_object", {}).get(label, {})
                 rate = part.get("grasp", {}).get("success_rate", math.nan)
-                low, high = wilson_interval(rate, int(part.get("episodes", 0)), confidence)
+                low, high = wilson_interval(rate, episode_count(part), confidence)
                 rates.append(rate)
                 lows.append(rate - low if math.isfinite(low) else 0.0)
                 highs.append(high - rate if math.isfinite(high) else 0.0)
@@ -201,7 +210,7 @@ def plot_grasp_per_object_over_seeds(runs_by_reward: Mapping[str, Sequence], pat
         return run.eval if split == "train" else run.eval.get("held_out")
 
     def rate_and_count(part):
-        return (part or {}).get("grasp", {}).get("success_rate"), int((part or {}).get("episodes", 0))
+        return (part or {}).get("grasp", {}).get("success_rate"), episode_count(part or {})
 
     def bar(parts):
         """Mean and (low, high) error-bar lengths of the rates of ``parts`` (one per run)."""

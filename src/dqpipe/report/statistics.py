@@ -118,7 +118,11 @@ SIGNIFICANCE_LEVEL = 0.05
 
 
 def welch_p(a: Sequence[float], b: Sequence[float]) -> float:
-    """Welch's two-sided p of two samples (at least two values each)."""
+    """Welch's two-sided p of two samples (at least two values each); NaN where neither varies, since the test's
+    degrees of freedom are then 0/0 (scipy gave p = 0 for [0.02, 0.02, 0.02] against [0, 0, 0], which a verdict
+    would have called significant on no spread at all)."""
+    if np.ptp(np.asarray(a, dtype=float)) == 0 and np.ptp(np.asarray(b, dtype=float)) == 0:
+        return math.nan
     with warnings.catch_warnings():
         # scipy warns of "precision loss" for a constant sample (e.g. grasp 0.02 on both seeds); its p is right.
         warnings.filterwarnings("ignore", "Precision loss", RuntimeWarning)
