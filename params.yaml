@@ -3,7 +3,7 @@
 # The shortened CI profile (profiles/ci.yaml) overrides some of these values and nothing else.
 
 seed: 1            # every random source derives from this integer
-reward: dq         # pose-error representation: dq (the paper's dual quaternions) | euler (the paper's baseline)
+reward: dq         # pose-error representation: dq (the paper's dual quaternions) | euler (the paper's baseline) | euler_wrapped (it without the seam at roll π)
 reward_form: eq9   # eq9 (the paper's Eq. 9) | progress (potential-based: k·(E(t-1) - E(t)), E = λr·θ + λd·d)
 workers: 0         # processes at once (0: one per CPU) for the evaluation's episodes, the training's validation
                    # rounds and posed scenes; no result depends on it, so no stage re-runs when it changes

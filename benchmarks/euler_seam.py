@@ -10,7 +10,7 @@ baseline's signal that costs, two ways:
   - ``--episodes N``: N scripted-oracle reach episodes of the evaluation list in the real env under
     ``reward: euler``, step by step: the share of steps whose Euler angle reads above π while the geodesic angle
     is below 0.1 rad; the share of steps the raw Euler Eq. 9 punishes although each Euler-angle difference
-    wrapped to (−π, π] (:func:`wrapped_euler_distance`, the same angles without the seam) shrank with the distance;
+    wrapped to (−π, π] (``dqpipe.euler.wrapped_euler_distance``, ``reward: euler_wrapped``'s angle) shrank with the distance;
     and the steps whose raw angle jumps by more than π (each such jump moves the progress form's potential
     λr·θ by ~2 in one step, k·2 = 60 of reward at the default ``progress_scale``).
 Run from the repository root after ``dvc repro scene``:
@@ -27,18 +27,12 @@ import numpy as np
 
 from dqpipe.cli import add_scene_options, exit_status
 from dqpipe.env import ReachEnv
-from dqpipe.euler import euler_xyz_from_quat_xyzw, linear_distance
+from dqpipe.euler import linear_distance, wrapped_euler_distance
 from dqpipe.evaluate import evaluation_episodes, oracle_policy
 from dqpipe.profile import params_with
 
 ROOT = Path(__file__).resolve().parents[1]
 AT_TARGET_RAD = 0.1  # "at its target": a geodesic angle below this
-
-
-def wrapped_euler_distance(quat_a_xyzw, quat_b_xyzw) -> float:
-    """The L2 norm of the XYZ Euler-angle difference with each component wrapped to (−π, π], radians."""
-    delta = euler_xyz_from_quat_xyzw(quat_b_xyzw) - euler_xyz_from_quat_xyzw(quat_a_xyzw)
-    return float(np.linalg.norm(np.angle(np.exp(1j * delta))))
 
 
 def finished_runs(run_dirs: list[Path]) -> dict:
@@ -72,12 +66,12 @@ def oracle_steps(params, episodes: int, scene_dir: Path, objects_manifest: Path)
     for spec in evaluation_episodes(params, params.objects.train)[:episodes]:
         _, info = env.reset(seed=spec.reset_seed, options={"episode": spec})  # as the evaluation replays it
         raw_before = info["euler_error_rad"]
-        previous = (wrapped_euler_distance(info["tcp_quaternion_xyzw"], info["target_quaternion_xyzw"]),
+        previous = (float(wrapped_euler_distance(info["tcp_quaternion_xyzw"], info["target_quaternion_xyzw"])),
                     float(linear_distance(info["tcp_position"], info["target_position"])))
         truncated = False
         while not truncated:
             _, reward, _, truncated, info = env.step(oracle_policy(None, env))
-            wrapped = (wrapped_euler_distance(info["tcp_quaternion_xyzw"], info["target_quaternion_xyzw"]),
+            wrapped = (float(wrapped_euler_distance(info["tcp_quaternion_xyzw"], info["target_quaternion_xyzw"])),
                        float(linear_distance(info["tcp_position"], info["target_position"])))
             improved = wrapped[0] < previous[0] - tolerance and wrapped[1] < previous[1] - tolerance
             steps += 1

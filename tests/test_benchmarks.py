@@ -231,14 +231,9 @@ def test_the_state_ladder_on_the_footprint_splits_its_validation_by_the_home_tar
 def test_euler_seam_counts_target_poses_that_the_raw_euler_angle_reads_as_2pi(scene_assets, tmp_path):
     """The committed runs' rows and two oracle episodes in the env: every count within its total, and the seam
     itself, a tool a hair either side of roll π, read ~2π by the raw Euler angle and ~0 once wrapped."""
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        from euler_seam import wrapped_euler_distance
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
     from scipy.spatial.transform import Rotation
 
-    from dqpipe.euler import euler_distance
+    from dqpipe.euler import euler_distance, wrapped_euler_distance
 
     a, b = (Rotation.from_euler("xyz", [np.pi - 1e-3, 0, 0]).as_quat(), Rotation.from_euler("xyz", [-np.pi + 1e-3, 0, 0]).as_quat())
     assert euler_distance(a, b) == pytest.approx(2 * np.pi - 2e-3) and wrapped_euler_distance(a, b) == pytest.approx(2e-3)

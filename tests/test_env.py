@@ -52,7 +52,7 @@ def test_each_step_pays_the_reward_of_its_measure_and_form_from_the_poses_it_rep
     """The env's reward is rewards.reward of the chosen measure on the poses its info reports, step by step; and the
     two measures pay differently on the same episode and actions (an env that ignored ``reward`` would not)."""
     paid = {}
-    for name in ("dq", "euler"):
+    for name in ("dq", "euler", "euler_wrapped"):
         env = make_env(reward=name, reward_form=reward_form, max_steps=6)
         _, info = env.reset(seed=5)
         actions = np.random.default_rng(0).uniform(-1, 1, (6, *env.action_space.shape)).astype(np.float32)

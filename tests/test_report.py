@@ -495,6 +495,24 @@ def test_verdict_is_written_from_the_numbers(tmp_path):
         "no difference is significant at the 5 % level (Welch, n = 3 and 3).")
 
 
+def test_a_wrapped_euler_baseline_gets_its_own_rows_and_verdict_beside_the_paper_s(tmp_path):
+    """reward: euler_wrapped (the Euler baseline without the seam at roll π) is a third reward: its runs get rows
+    of their own in Table III, with no paper figure, and a verdict of their own; the paper's DQ-vs-Euler verdict
+    stands as it was."""
+    from dqpipe.report import build_aggregate, compare_rewards, verdict_markdown
+
+    runs = [load_run(d) for d in write_six_runs(tmp_path / "runs")]
+    wrapped = [dataclasses.replace(r, name=r.name.replace("euler", "wrapped"), reward="euler_wrapped")
+               for r in runs if r.reward == "euler"]
+    report = build_aggregate(runs + wrapped, tmp_path / "out").read_text()
+    assert verdict_markdown("eq9", compare_rewards(runs)) in report
+    against = verdict_markdown("eq9, against Euler (wrapped)", compare_rewards(runs + wrapped, other="euler_wrapped"),
+                               "euler_wrapped")
+    assert against in report and against.startswith("**eq9, against Euler (wrapped)** (3 DQ and 3 Euler (wrapped) runs")
+    assert "DQ beats Euler (wrapped) beyond the spread over seeds" in against
+    assert "| grasp success | Euler (wrapped) | — |" in report
+
+
 def test_run_table_has_one_row_per_run_from_its_metrics(tmp_path):
     from dqpipe.report import RUN_TABLE_COLUMNS
 

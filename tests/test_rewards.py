@@ -175,7 +175,7 @@ _points = st.lists(st.floats(-1, 1), min_size=3, max_size=3).map(np.array)
 @given(_points, _unit_quats, _points, _unit_quats, st.sampled_from([(1, 1), (1, -1), (-1, 1), (-1, -1)]))
 def test_both_measures_ignore_the_sign_of_either_quaternion_and_are_symmetric(p_tcp, q_tcp, p_target, q_target, signs):
     """PyBullet may report either of q and −q for one orientation: no error measure may depend on which."""
-    for measure in (dq_error, euler_error):
+    for measure in (dq_error, euler_error, error_function("euler_wrapped")):
         base = measure(p_tcp, q_tcp, p_target, q_target)
         flipped = measure(p_tcp, signs[0] * q_tcp, p_target, signs[1] * q_target)
         assert flipped.theta == pytest.approx(base.theta, abs=1e-6) and flipped.d == pytest.approx(base.d, abs=1e-9)
@@ -183,3 +183,17 @@ def test_both_measures_ignore_the_sign_of_either_quaternion_and_are_symmetric(p_
     assert forward.theta == pytest.approx(backward.theta, abs=1e-6) and forward.d == pytest.approx(backward.d, abs=1e-9)
     assert 0.0 <= forward.theta <= np.pi + 1e-9
     assert forward.d == pytest.approx(0.5 * np.linalg.norm(p_tcp - p_target), abs=1e-9)  # dq's d: half the distance
+
+
+def test_the_wrapped_euler_measure_has_no_seam_at_the_tool_down_target():
+    """A tool a hair either side of roll π: the raw Euler norm reads ~2π, the wrapped one the hair; elsewhere the
+    two agree, and d is euler's Euclidean distance."""
+    wrapped = error_function("euler_wrapped")
+    position = np.array([0.2, -0.5, 0.1])
+    a = Rotation.from_euler("xyz", [np.pi - 1e-3, 0.1, 0.2]).as_quat()
+    b = Rotation.from_euler("xyz", [-np.pi + 1e-3, 0.1, 0.2]).as_quat()
+    assert euler_error(position, a, position, b).theta == pytest.approx(2 * np.pi - 2e-3)
+    assert wrapped(position, a, position, b).theta == pytest.approx(2e-3)
+    c = Rotation.from_euler("xyz", [2.0, 0.3, -0.4]).as_quat()
+    far = position + [0.3, 0.0, 0.0]
+    assert wrapped(position, c, far, DOWN) == pytest.approx(euler_error(position, c, far, DOWN))

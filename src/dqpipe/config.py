@@ -19,12 +19,12 @@ import yaml
 
 from dqpipe.errors import ConfigError
 
-REWARDS = ("dq", "euler")
+REWARDS = ("dq", "euler", "euler_wrapped")
 """Pose-error representations (``reward``): the paper's comparison."""
 REWARD_FORMS = ("eq9", "progress")
 """Reward forms (``reward_form``): the paper's Eq. 9, or potential-based progress."""
-REWARD_LABELS = {"dq": "DQ", "euler": "Euler"}
-REWARD_COLOURS = {"dq": "tab:blue", "euler": "tab:orange"}
+REWARD_LABELS = {"dq": "DQ", "euler": "Euler", "euler_wrapped": "Euler (wrapped)"}
+REWARD_COLOURS = {"dq": "tab:blue", "euler": "tab:orange", "euler_wrapped": "tab:green"}
 REWARD_FORM_LABELS = {"eq9": "Eq. 9", "progress": "progress"}
 ENCODER_SIGNALS = ("critic", "aux", "aux_only", "state")
 """What shapes the actor's view (``sac.encoder``): see :class:`SacParams`."""
@@ -271,7 +271,7 @@ class Params:
     """All of ``params.yaml``."""
 
     seed: int = dataclasses.field(metadata=_check(_non_negative))
-    reward: Literal["dq", "euler"]
+    reward: Literal["dq", "euler", "euler_wrapped"]
     reward_form: Literal["eq9", "progress"]
     assets: AssetsParams
     objects: ObjectsParams

@@ -32,6 +32,14 @@ def euler_distance(quat_a_xyzw, quat_b_xyzw) -> np.ndarray:
     return np.linalg.norm(delta, axis=-1)
 
 
+def wrapped_euler_distance(quat_a_xyzw, quat_b_xyzw) -> np.ndarray:
+    """The same Euler angles without the seam: the L2 norm of their difference with each component wrapped to
+    (−π, π], radians (``reward: euler_wrapped``). Not the geodesic angle: still three angles of different
+    meaning added as one vector, which is the Euler baseline's other weakness."""
+    delta = euler_xyz_from_quat_xyzw(quat_b_xyzw) - euler_xyz_from_quat_xyzw(quat_a_xyzw)
+    return np.linalg.norm(np.angle(np.exp(1j * delta)), axis=-1)
+
+
 def linear_distance(position_a, position_b) -> np.ndarray:
     """Euclidean distance between two positions (metres), ``(...,)``."""
     return np.linalg.norm(np.asarray(position_b, np.float64) - np.asarray(position_a, np.float64), axis=-1)

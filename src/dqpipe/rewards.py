@@ -50,7 +50,7 @@ import numpy as np
 from dqpipe import dq
 from dqpipe.config import REWARD_FORMS, REWARDS, RewardParams
 from dqpipe.errors import ConfigError
-from dqpipe.euler import euler_distance, linear_distance
+from dqpipe.euler import euler_distance, linear_distance, wrapped_euler_distance
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,7 +74,14 @@ def euler_error(tcp_position, tcp_quat_xyzw, target_position, target_quat_xyzw) 
     )
 
 
-ERROR_MEASURES: dict[str, Callable[..., PoseError]] = {"dq": dq_error, "euler": euler_error}
+def euler_wrapped_error(tcp_position, tcp_quat_xyzw, target_position, target_quat_xyzw) -> PoseError:
+    """The baseline without its seam: θ the XYZ Euler-angle difference wrapped per angle (rad), d as ``euler``'s."""
+    return PoseError(float(wrapped_euler_distance(tcp_quat_xyzw, target_quat_xyzw)),
+                     float(linear_distance(tcp_position, target_position)))
+
+
+ERROR_MEASURES: dict[str, Callable[..., PoseError]] = {"dq": dq_error, "euler": euler_error,
+                                                       "euler_wrapped": euler_wrapped_error}
 assert tuple(ERROR_MEASURES) == REWARDS
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from dqpipe import compute_record
-from dqpipe.config import REWARD_LABELS
+from dqpipe.config import REWARD_LABELS, REWARDS
 from dqpipe.errors import AssetError, DqpipeError
 from dqpipe.io import atomic_dir, write_json_atomic, write_text_atomic
 from dqpipe.report.configurations import group_runs
@@ -45,28 +45,30 @@ from dqpipe.report.statistics import (
 def _table_iii_rows(tab: Mapping, with_paper: bool) -> tuple[list[str], list[list[str]]]:
     """Header and rows of Table III (errors and grasp success per reward) for one configuration's table."""
     policies = [p for p in POLICY_LABELS if any(p in tab.get(r, {}) for r in tab)]
-    rewards = [r for r in ("dq", "euler") if r in tab]
+    rewards = [r for r in REWARDS if r in tab]
     rows = []
     # An optional error only where every run of both rewards measured it: their rows then stand on the same seeds.
     for metric, name in reported_error_metrics(tab[reward].get("agent", {}) for reward in rewards):
         for reward in rewards:
-            paper = _fmt(PAPER_TABLE_III[reward][metric], 2) if metric in PAPER_TABLE_III[reward] else "—"
+            paper = _fmt(PAPER_TABLE_III[reward][metric], 2) if metric in PAPER_TABLE_III.get(reward, {}) else "—"
             rows.append([name, REWARD_LABELS[reward], paper if with_paper else ""]
                         + [fmt_interval(tab[reward].get(p, {}).get(metric)) for p in policies])
     for reward in rewards:
-        paper = PAPER_GRASP_SUCCESS[reward]
-        rows.append(["grasp success", REWARD_LABELS[reward], f"≈ {paper[0]:.2f} ± {paper[1]:.2f} †" if with_paper else ""]
+        paper = PAPER_GRASP_SUCCESS.get(reward)
+        paper_text = f"≈ {paper[0]:.2f} ± {paper[1]:.2f} †" if paper else "—"
+        rows.append(["grasp success", REWARD_LABELS[reward], paper_text if with_paper else ""]
                     + [fmt_interval(tab[reward].get(p, {}).get("grasp_success_rate"), 2) for p in policies])
     return ["metric", "reward", "paper"] + [f"ours: {POLICY_LABELS[p]}" for p in policies], rows
 
 
-def verdict_markdown(label: str, comparison: Mapping) -> str:
-    """One paragraph, written from the numbers: does DQ beat Euler in this configuration, by how much, and is
-    the difference beyond the seed-to-seed spread?"""
+def verdict_markdown(label: str, comparison: Mapping, other: str = "euler") -> str:
+    """One paragraph, written from the numbers: does DQ beat ``other`` (a baseline reward) in this configuration,
+    by how much, and is the difference beyond the seed-to-seed spread?"""
+    name_other = REWARD_LABELS[other]
     if not comparison:
         return f"**{label}:** no verdict: it needs runs of both rewards."
     n_dq = len(next(iter(comparison.values()))["dq"])
-    n_euler = len(next(iter(comparison.values()))["euler"])
+    n_euler = len(next(iter(comparison.values()))[other])
     parts, beyond, behind = [], [], []
     for measure, name, unit, _ in AGENT_MEASURES:
         c = comparison.get(measure)
@@ -77,23 +79,23 @@ def verdict_markdown(label: str, comparison: Mapping) -> str:
         spread = {True: "beyond the spread over seeds", False: "within the spread over seeds",
                   None: "one run on a side"}[c["beyond_seed_spread"]]
         p = f", Welch p = {c['welch_p']:.2g}" if math.isfinite(c["welch_p"]) else ""
-        parts.append(f"{name} {c['dq_mean']:.{digits}f} against {c['euler_mean']:.{digits}f}{unit_text} "
-                     f"({'DQ better' if c['wins'] else 'Euler better' if c['difference'] else 'equal'} by "
+        parts.append(f"{name} {c['dq_mean']:.{digits}f} against {c[f'{other}_mean']:.{digits}f}{unit_text} "
+                     f"({'DQ better' if c['wins'] else f'{name_other} better' if c['difference'] else 'equal'} by "
                      f"{abs(c['difference']):.{digits}f}{unit_text}, {spread}{p})")
         if c["beyond_seed_spread"]:
             (beyond if c["wins"] else behind).append(name)
     wins = [name for measure, name, _, _ in AGENT_MEASURES if comparison.get(measure, {}).get("wins")]
     if beyond or behind:
-        summary = "; ".join(([f"DQ beats Euler beyond the spread over seeds on {', '.join(beyond)}"] if beyond else [])
-                            + ([f"Euler beats DQ beyond it on {', '.join(behind)}"] if behind else []))
+        summary = "; ".join(([f"DQ beats {name_other} beyond the spread over seeds on {', '.join(beyond)}"] if beyond else [])
+                            + ([f"{name_other} beats DQ beyond it on {', '.join(behind)}"] if behind else []))
         summary += " (every seed of one better than every seed of the other)"
     elif wins:
         summary = f"DQ is better in the mean on {', '.join(wins)}, but no difference is beyond the spread over seeds"
     else:
-        summary = "DQ does not beat Euler on any measure"
+        summary = f"DQ does not beat {name_other} on any measure"
     # Apart ranges are weak evidence with few seeds (two a side: by luck alone, one chance in six that both DQ
     # seeds beat both Euler seeds), so the paragraph also says which differences Welch's test finds significant.
-    significant = [f"{name} ({'DQ' if comparison[measure]['wins'] else 'Euler'} better)"
+    significant = [f"{name} ({'DQ' if comparison[measure]['wins'] else name_other} better)"
                    for measure, name, _, _ in AGENT_MEASURES
                    if comparison.get(measure, {}).get("welch_p", math.nan) < SIGNIFICANCE_LEVEL]
     level = f"{SIGNIFICANCE_LEVEL:.0%}".replace("%", " %")
@@ -102,7 +104,7 @@ def verdict_markdown(label: str, comparison: Mapping) -> str:
     if n_dq < 2 or n_euler < 2:
         summary = (f"DQ is better in the mean on {', '.join(wins)}" if wins else "DQ is not better on any measure") + (
             ", with one run on a side: no spread over seeds to judge it against")
-    return f"**{label}** ({n_dq} DQ and {n_euler} Euler runs, means over runs, DQ first): " + "; ".join(parts) + f". {summary}."
+    return f"**{label}** ({n_dq} DQ and {n_euler} {name_other} runs, means over runs, DQ first): " + "; ".join(parts) + f". {summary}."
 
 
 def videos_markdown(videos: Sequence[str]) -> list[str]:
@@ -127,6 +129,10 @@ def aggregate_markdown(groups: Sequence[Mapping], runs: Sequence[RunMetrics], fi
             "and the seed, one code revision, one precision where recorded). Generated by `python -m dqpipe.report aggregate`; do not edit by hand."), "",
            "## Verdict", ""]
     out += [verdict_markdown(g["label"], g["comparison"]) + "\n" for g in groups]
+    # A baseline beyond the paper's (reward: euler_wrapped) gets a verdict of its own where a group has its runs.
+    out += [verdict_markdown(f'{g["label"]}, against {REWARD_LABELS[other]}', compare_rewards(g["runs"], "train", other=other),
+                             other) + "\n"
+            for g in groups for other in REWARDS if other not in ("dq", "euler") and any(r.reward == other for r in g["runs"])]
     for g in groups:
         out += [f"## Configuration: {g['label']}", ""]
         if g["differences"]:
