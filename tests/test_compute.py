@@ -66,3 +66,14 @@ def test_merge_keeps_agreeing_values_and_joins_the_rest(sessions):
         distinct = list(dict.fromkeys(str(s[key]) for s in sessions))
         assert merged[key] == (sessions[0][key] if len(distinct) == 1 else " | ".join(distinct))
     assert merge([{"precision": "bf16"}, {"precision": "bf16", "gpu": "H100"}]) == {"precision": "bf16", "gpu": "unknown | H100"}
+
+
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="this machine has CUDA: sac.device=cuda is met")
+def test_sac_device_cuda_without_cuda_is_refused_not_quietly_the_cpu():
+    """Regression: SB3's get_device("cuda") falls back to the CPU without a word, so a run asked for on the GPU
+    trained on the CPU (days at the paper's budget) and recorded device cpu."""
+    sac = dataclasses.replace(load_params(ROOT / "params.yaml").sac, device="cuda")
+    with pytest.raises(ConfigError, match="sac.device=cuda but torch .* sees no CUDA device: set sac.device=auto"):
+        describe(sac)
+    assert compute.resolve_device("auto").type == "cpu" and compute.resolve_device("cpu").type == "cpu"
+    assert compute.main(["fp32", "cuda"]) == 2

@@ -41,14 +41,14 @@ from scipy.spatial.transform import Rotation
 from stable_baselines3 import SAC
 from stable_baselines3.common.save_util import load_from_zip_file, recursive_setattr
 from stable_baselines3.common.type_aliases import GymEnv
-from stable_baselines3.common.utils import get_device, polyak_update
+from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import VecEnv
 from torch.nn import functional as F
 
 from dqpipe.config import SacParams
 from dqpipe.errors import AssetError, ConfigError
 from dqpipe.learn.buffer import CompactDictReplayBuffer, check_buffer_fits
-from dqpipe.learn.compute import resolve_precision
+from dqpipe.learn.compute import resolve_device, resolve_precision
 from dqpipe.learn.encoder import DEFAULT_KERNEL_SIZES, DEFAULT_STRIDES, smallest_image
 from dqpipe.learn.policy import (
     IMAGES_KEY,
@@ -450,7 +450,7 @@ def make_agent(
             f"{tuple(encoder_kernel_sizes)}, strides {tuple(encoder_strides)}, sac.encoder_pool={sac.encoder_pool}): "
             f"use at least {needed}"
         )
-    torch_device = get_device(sac.device)
+    torch_device = resolve_device(sac.device)
     use_bf16 = resolve_precision(sac.precision, torch_device) == "bf16"
     bf16_images = bf16_buffer_images(use_bf16, torch_device) if buffer_bf16_images is None else buffer_bf16_images
     check_buffer_fits(env.observation_space, env.action_space, sac.buffer_size, available_bytes=available_bytes,

@@ -45,10 +45,19 @@ def processor_name() -> str:
     return platform.processor() or "unknown"
 
 
+def resolve_device(name: str) -> th.device:
+    """The torch device ``sac.device`` names (``auto``: CUDA where present, else the CPU). An explicit ``cuda`` where
+    torch sees none is a ConfigError: SB3 would fall back to the CPU without a word, and train for days."""
+    if name.startswith("cuda") and not th.cuda.is_available():
+        raise ConfigError(f"sac.device={name} but torch {th.__version__} sees no CUDA device: set sac.device=auto "
+                          "(or cpu), or install torch's CUDA build (README: Install)")
+    return get_device(name)
+
+
 def describe(sac: SacParams) -> dict:
     """The record of what computes a run with ``sac``: device (cpu | cuda), precision (bf16 | fp32), torch threads,
     torch version, processor and CPU count. Equal records: the same kind of computation."""
-    device = get_device(sac.device)
+    device = resolve_device(sac.device)
     record = {"device": device.type, "precision": resolve_precision(sac.precision, device),
               "torch_threads": int(sac.torch_threads), "torch": th.__version__,
               "processor": processor_name(), "cpus": os.cpu_count()}
@@ -67,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("device", nargs="?", default="auto")
     args = parser.parse_args(argv)
     try:
-        print(resolve_precision(args.precision, get_device(args.device)))
+        print(resolve_precision(args.precision, resolve_device(args.device)))
     except ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
