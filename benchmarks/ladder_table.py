@@ -1,7 +1,11 @@
-"""A markdown table of ``ladder_state_sac.py --footprint --near-jump`` runs: the final validation of each run, then
-the mean over seeds (± the 95 % t half-width, from two seeds on) per ``env.symmetric_target``, from the runs' JSON files alone.
+"""A markdown table of ``ladder_state_sac.py`` runs: the final validation of each run, then the mean over seeds (± the
+95 % t half-width, from two seeds on) per value of ``--by`` (default ``symmetric_target``), from the runs' JSON files
+alone.
 
     python benchmarks/ladder_table.py results/symmetric-target-ladder/*.json
+    python benchmarks/ladder_table.py --by reward results/euler-seam-ladder/*.json
+
+``--footprint --near-jump`` runs (every run given) get the columns below; other runs the basic ones (``BASIC``).
 
 Angles are to the nearest equivalent grasp (radians), so the two targets are measured alike; linear errors in mm.
 ``list``: the evaluate stage's 50 episodes (``near``: its episodes within 0.1 rad of a jump of the home target);
@@ -25,17 +29,29 @@ COLUMNS = (
 )
 
 
-def table(runs: list[dict]) -> str:
+BASIC = (
+    ("linear mm", lambda v: 1000 * v["linear_error_m"]),
+    ("angle rad (geodesic)", lambda v: v["angle_error_rad"]),
+    ("success within 20 mm", lambda v: v["success_20mm"]),
+)
+
+
+def near_jump_run(run: dict) -> bool:
+    return bool(run.get("footprint")) and "turned_near_jump" in run["validation"][-1]
+
+
+def table(runs: list[dict], by: str = "symmetric_target") -> str:
+    columns = COLUMNS if all(near_jump_run(run) for run in runs) else BASIC
     final = [(run, run["validation"][-1]) for run in runs]
-    head = ["symmetric target", "seed", "steps", *(name for name, _ in COLUMNS)]
+    head = [by.replace("_", " "), "seed", "steps", *(name for name, _ in columns)]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for run, last in sorted(final, key=lambda pair: (pair[0]["symmetric_target"], pair[0]["seed"])):
-        cells = [run["symmetric_target"], str(run["seed"]), str(last["step"])]
-        lines.append("| " + " | ".join(cells + [f"{value(last):.3f}" for _, value in COLUMNS]) + " |")
-    for target in sorted({run["symmetric_target"] for run in runs}):
-        chosen = [last for run, last in final if run["symmetric_target"] == target]
-        cells = [f"**{target}, mean of {len(chosen)}**", "", ""]
-        for _, value in COLUMNS:
+    for run, last in sorted(final, key=lambda pair: (str(pair[0][by]), pair[0]["seed"])):
+        cells = [str(run[by]), str(run["seed"]), str(last["step"])]
+        lines.append("| " + " | ".join(cells + [f"{value(last):.3f}" for _, value in columns]) + " |")
+    for group in sorted({str(run[by]) for run in runs}):
+        chosen = [last for run, last in final if str(run[by]) == group]
+        cells = [f"**{group}, mean of {len(chosen)}**", "", ""]
+        for _, value in columns:
             summary = interval([value(last) for last in chosen])
             half = summary["ci95_high"] - summary["mean"]
             cells.append(f"{summary['mean']:.3f} ± {half:.3f}" if summary["n"] > 1 else f"{summary['mean']:.3f}")
@@ -46,14 +62,15 @@ def table(runs: list[dict]) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("runs", nargs="+", type=Path, help="ladder_state_sac.py --out files")
+    parser.add_argument("--by", default="symmetric_target", help="the run field to group by (e.g. reward)")
     args = parser.parse_args()
     runs = [json.loads(path.read_text()) for path in args.runs]
-    unusable = [str(path) for path, run in zip(args.runs, runs)
-                if not run.get("footprint") or "turned_near_jump" not in run["validation"][-1]]
+    unusable = [str(path) for path, run in zip(args.runs, runs) if args.by not in run]
     if unusable:
-        print(f"error: not a --footprint --near-jump run: {', '.join(unusable)}", file=sys.stderr)
+        print(f"error: no {args.by!r} in {', '.join(unusable)}: pass --by a field of ladder_state_sac.py's JSON",
+              file=sys.stderr)
         return 2
-    print(table(runs))
+    print(table(runs, args.by))
     return 0
 
 
