@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
+from dqpipe import rewards
 from dqpipe.cli import add_scene_options, exit_status
 from dqpipe.env import ReachEnv
-from dqpipe.euler import linear_distance, wrapped_euler_distance
 from dqpipe.evaluate import evaluation_episodes, oracle_policy
 from dqpipe.profile import params_with
 
@@ -62,18 +62,21 @@ def oracle_steps(params, episodes: int, scene_dir: Path, objects_manifest: Path)
     env = ReachEnv(params=params, object_ids=params.objects.train, observation="state", reward="euler",
                    reward_form="eq9", scene_dir=scene_dir, objects_manifest=objects_manifest)
     steps = seam_steps = near_steps = punished = wrapped_positive = punished_but_wrapped_positive = crossings = 0
-    tolerance = params.reward_params.improvement_tolerance
+    wrapped_error = rewards.error_function("euler_wrapped")
+
+    def wrapped(info):  # the same pose measured by reward: euler_wrapped
+        return wrapped_error(info["tcp_position"], info["tcp_quaternion_xyzw"], info["target_position"],
+                             info["target_quaternion_xyzw"])
+
     for spec in evaluation_episodes(params, params.objects.train)[:episodes]:
         _, info = env.reset(seed=spec.reset_seed, options={"episode": spec})  # as the evaluation replays it
         raw_before = info["euler_error_rad"]
-        previous = (float(wrapped_euler_distance(info["tcp_quaternion_xyzw"], info["target_quaternion_xyzw"])),
-                    float(linear_distance(info["tcp_position"], info["target_position"])))
+        previous = wrapped(info)
         truncated = False
         while not truncated:
             _, reward, _, truncated, info = env.step(oracle_policy(None, env))
-            wrapped = (float(wrapped_euler_distance(info["tcp_quaternion_xyzw"], info["target_quaternion_xyzw"])),
-                       float(linear_distance(info["tcp_position"], info["target_position"])))
-            improved = wrapped[0] < previous[0] - tolerance and wrapped[1] < previous[1] - tolerance
+            error = wrapped(info)
+            improved = rewards.reward(error, previous, params.reward_params, form="eq9") > 0
             steps += 1
             near = info["angle_error_rad"] < AT_TARGET_RAD
             near_steps += near
@@ -83,7 +86,7 @@ def oracle_steps(params, episodes: int, scene_dir: Path, objects_manifest: Path)
             punished_but_wrapped_positive += reward < 0 and improved
             crossings += abs(info["euler_error_rad"] - raw_before) > np.pi  # the raw angle jumped across the seam
             raw_before = info["euler_error_rad"]
-            previous = wrapped
+            previous = error
     env.close()
     return {"episodes": episodes, "steps": steps, "steps_at_target": near_steps,
             "steps_at_target_reading_above_pi": seam_steps, "steps_punished_raw": punished,

@@ -340,9 +340,9 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
             raise ConfigError(f"{where} must be an integer, got {value!r}")
         return value
     if tp is float:
-        if exponent_float(value) is not None:
+        if (number := exponent_float(value)) is not None:
             # Unambiguous: the float YAML 1.2 and DVC read there, not text (PyYAML's YAML 1.1 wants 3.0e-4).
-            return exponent_float(value)
+            return number
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where} must be a number, got {value!r}")
         return float(value)

@@ -59,8 +59,8 @@ def merge_overrides(base: dict, overrides: dict, where: str = "", source: str = 
             fix = f"--set {path}.KEY=VALUE" if assignment else f"its keys under {key}:"
             raise ConfigError(f"{label}: {path} is a section, not a value: write {fix}")
         else:
-            if isinstance(current, float) and exponent_float(value) is not None:
-                value = exponent_float(value)  # `3e-4` is text to PyYAML: written as the float it means
+            if isinstance(current, float) and (number := exponent_float(value)) is not None:
+                value = number  # `3e-4` is text to PyYAML: written as the float it means
             base[key] = value
 
 
