@@ -41,6 +41,7 @@ convert:
   vhacd_resolution: 100000
   drop_seconds: 1.5                  # length of the settling drop test
   drop_height_m: 0.02
+  render_texture_px: 1024            # render texture's longer side at most (the scans' are 4096); 0: the scan's own
 
 scene:
   table_size_m: [1.2, 1.0, 0.05]

@@ -10,15 +10,17 @@ from pathlib import Path
 import numpy as np
 import pybullet as p
 import pytest
+from PIL import Image
 
-from dqpipe.assets.mesh import read_obj_groups, scan_files
+from dqpipe.assets.mesh import read_obj_groups, scan_files, write_render_texture
 from dqpipe.assets.resting import remove_yaw_xyzw
 from dqpipe.assets.ycb import convert_all, write_manifest
 from dqpipe.config import ConvertParams
 from dqpipe.errors import AssetError
 
 OBJECT_IDS = ("061_foam_brick", "005_tomato_soup_can")
-PARAMS = ConvertParams(decomposition="vhacd", render_triangles=800, vhacd_resolution=20000, drop_seconds=1.0, drop_height_m=0.01)
+PARAMS = ConvertParams(decomposition="vhacd", render_triangles=800, vhacd_resolution=20000, drop_seconds=1.0, drop_height_m=0.01,
+                       render_texture_px=512)
 
 @pytest.fixture(scope="module")
 def extract(asset_mirror):
@@ -106,14 +108,20 @@ def test_masses_are_the_published_ones_and_sizes_plausible(converted):
 
 def test_render_mesh_is_within_budget_and_textured(converted):
     root, manifest = converted
-    for entry in manifest["objects"].values():
+    for object_id, entry in manifest["objects"].items():
         visual = root / entry["paths"]["visual"]
         faces = [line for line in visual.read_text().splitlines() if line.startswith("f ")]
         assert 0 < len(faces) == entry["triangles"]["render"] <= PARAMS.render_triangles
         assert entry["render_texture"] == "uv"
         mtl = (visual.parent / "visual.mtl").read_text()
         texture = mtl.split("map_Kd", 1)[1].split()[0]
-        assert (visual.parent / texture).is_file()
+        with Image.open(visual.parent / texture) as written, Image.open(scan_files(root / "raw", object_id).texture) as scan:
+            # The scans' 4096 px textures, area-averaged down to the budget: the same picture, its mean colour kept.
+            assert max(scan.size) > PARAMS.render_texture_px
+            assert list(written.size) == entry["render_texture_px"] and max(written.size) == PARAMS.render_texture_px
+            assert written.size[0] * scan.size[1] == written.size[1] * scan.size[0]
+            np.testing.assert_allclose(np.asarray(written, dtype=float).mean(axis=(0, 1)),
+                                       np.asarray(scan, dtype=float).mean(axis=(0, 1)), atol=1.0)
 
 
 def test_collision_obj_holds_the_hulls(converted):
@@ -210,3 +218,21 @@ def test_converting_again_gives_the_same_bytes(converted, tmp_path):
     assert names == sorted(path.relative_to(second) for path in second.rglob("*") if path.is_file())
     for name in names:
         assert (first / name).read_bytes() == (second / name).read_bytes(), name
+
+
+@pytest.mark.parametrize("suffix", [".png", ".jpg"])
+def test_a_render_texture_is_area_averaged_to_its_budget_or_copied_within_it(tmp_path, suffix):
+    """A texture over ``convert.render_texture_px`` is box-averaged down, its aspect kept (a 1-px checkerboard
+    becomes its mean grey: a point sample would keep one colour of it); one within the budget, or a budget of 0,
+    is the scan's file byte for byte."""
+    checkerboard = ((np.indices((32, 64)).sum(axis=0) % 2) * 255).astype(np.uint8)
+    source = tmp_path / f"scan{suffix}"
+    Image.fromarray(np.repeat(checkerboard[:, :, None], 3, axis=2)).save(source)
+    assert write_render_texture(source, tmp_path / f"small{suffix}", 16) == (16, 8)
+    with Image.open(tmp_path / f"small{suffix}") as small:
+        assert small.size == (16, 8) and small.format == Image.open(source).format
+        np.testing.assert_allclose(np.asarray(small, dtype=float), 127.5, atol=2.0 if suffix == ".png" else 6.0)
+    for budget in (64, 100, 0):
+        copy = tmp_path / f"copy{budget}{suffix}"
+        assert write_render_texture(source, copy, budget) == (64, 32)
+        assert copy.read_bytes() == source.read_bytes()

@@ -84,6 +84,8 @@ class ConvertParams:
     vhacd_resolution: int = dataclasses.field(default=100000, metadata=_check(_positive))
     drop_seconds: float = dataclasses.field(default=1.5, metadata=_check(_positive))
     drop_height_m: float = dataclasses.field(default=0.02, metadata=_check(_non_negative))
+    render_texture_px: int = dataclasses.field(default=0, metadata=_check(_non_negative))
+    """The render texture's longer side at most, pixels (the scan's downsampled); 0 keeps the scan's own."""
 
 
 @dataclasses.dataclass(frozen=True)

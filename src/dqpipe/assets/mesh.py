@@ -11,6 +11,7 @@ import contextlib
 import dataclasses
 import os
 import re
+import shutil
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -341,6 +342,29 @@ def decimate_render_mesh(scan: trimesh.Trimesh, solid: trimesh.Trimesh, max_tria
         c_uv = np.einsum("nk,nkj->nj", c_bary, uv[scan.faces[c_face]])
         corner_uv[seam] = c_uv[:, None, :]
     return RenderMesh(vertices, faces, normals, corner_uv, "uv", mean_rgb, int(seam.sum()))
+
+
+def write_render_texture(source: Path, destination: Path, max_side_px: int) -> tuple[int, int]:
+    """Write the scan's texture ``source`` to ``destination`` (same format), area-averaged down so that its longer
+    side is at most ``max_side_px`` pixels (0: no limit; a texture within the limit is copied byte for byte).
+    Returns its (width, height) in pixels.
+
+    Why: the cameras see an object a few dozen pixels across, while PyBullet decodes and keeps the scan's full
+    texture in every process that loads the object (``benchmarks/RESULTS.md``). An area average is what a camera
+    pixel integrates over the texels it covers, which the renderer's point sampling of a finer texture does not."""
+    from PIL import Image  # stage-time only: the simulator never imports it
+
+    with Image.open(source) as image:
+        size = image.size
+        scale = max_side_px / max(size) if max_side_px else 1.0
+        if scale >= 1.0:
+            shutil.copyfile(source, destination)
+            return size
+        size = (max(1, round(size[0] * scale)), max(1, round(size[1] * scale)))
+        smaller = image.resize(size, Image.Resampling.BOX)
+        options = {"quality": 95} if image.format == "JPEG" else {}
+        smaller.save(destination, format=image.format, **options)
+    return size
 
 
 def write_render_obj(folder: Path, render: RenderMesh, texture_name: str | None) -> None:

@@ -23,7 +23,6 @@ radians, kilograms, seconds. Quaternions are PyBullet's (x, y, z, w).
 from __future__ import annotations
 
 import dataclasses
-import shutil
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -43,6 +42,7 @@ from dqpipe.assets.mesh import (
     solid_of,
     write_hulls_obj,
     write_render_obj,
+    write_render_texture,
 )
 from dqpipe.assets.resting import ContactParams, drop_test, footprint, rotate_points
 
@@ -103,6 +103,7 @@ def convert_object(
     vhacd_resolution: int,
     drop_seconds: float,
     drop_height_m: float,
+    render_texture_px: int = 0,
     contact: ContactParams = ContactParams(),
     coacd_threshold: float = 0.08,
     coacd_max_hulls: int = 32,
@@ -132,8 +133,9 @@ def convert_object(
     folder = out_root / object_id
     with atomic_dir(folder) as tmp:
         texture_name = files.texture.name
+        texture_px = None
         if render.texture == "uv":
-            shutil.copyfile(files.texture, tmp / texture_name)
+            texture_px = write_render_texture(files.texture, tmp / texture_name, render_texture_px)
         write_render_obj(tmp, render, texture_name)
         write_hulls_obj(tmp / "collision.obj", hulls)
         urdf_name = f"{object_id}.urdf"
@@ -178,6 +180,7 @@ def convert_object(
                          "min_turns": feet.iou_min_turns},
         "triangles": {"raw": int(len(scan.faces)), "render": int(len(render.faces)), "collision_hulls": len(hulls)},
         "render_texture": render.texture,
+        "render_texture_px": None if texture_px is None else list(texture_px),
         "render_seam_faces": render.seam_faces,
         "decomposition": decomposition,
         "contact": dataclasses.asdict(contact),
@@ -214,6 +217,7 @@ def convert_all(raw_root: str | Path, out_root: str | Path, object_ids: Sequence
             vhacd_resolution=convert_params.vhacd_resolution,
             drop_seconds=convert_params.drop_seconds,
             drop_height_m=convert_params.drop_height_m,
+            render_texture_px=convert_params.render_texture_px,
             contact=contact,
         )
         # In the log, not the manifest: an output must not change when nothing it depends on did (DVC would
