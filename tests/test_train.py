@@ -161,7 +161,8 @@ TrainingRun(params, "pretrain", RunPaths(Path({str(tmp_path / 'run')!r}), Path({
 def test_sigterm_stops_a_run_at_an_episode_end_with_a_checkpoint_it_resumes_from(tiny_params, scene_assets, tmp_path):
     """A real SIGTERM between validations: the stage saves a checkpoint at the episode's end and exits 130 with
     one line; the re-run continues from that step, not from the last validation."""
-    params = dataclasses.replace(tiny_params, pretrain=dataclasses.replace(tiny_params.pretrain, steps=400, eval_every=400))
+    steps = 160  # the stop 2 s in (below) came at step 48 on a slow 2-core machine: room for a machine 3x as fast
+    params = dataclasses.replace(tiny_params, pretrain=dataclasses.replace(tiny_params.pretrain, steps=steps, eval_every=steps))
     params_file = tmp_path / "params.json"
     params_file.write_text(json.dumps(dataclasses.asdict(params)))
     script = f"""
@@ -182,15 +183,15 @@ sys.exit(exit_status(lambda: TrainingRun(params, "pretrain", RunPaths(Path({str(
     deadline = time.monotonic() + 120
     while not learning.exists() and process.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
-    time.sleep(2.0)  # some episodes into the run, before its first validation at step 400
+    time.sleep(2.0)  # some episodes into the run, before its first validation at the run's end
     process.send_signal(signal.SIGTERM)
     out, err = process.communicate(timeout=120)
     assert process.returncode == 130, err[-2000:]
     assert not (tmp_path / "run").exists()  # an unfinished run is not an output
     state = json.loads((work / "run" / "checkpoint" / "state.json").read_text())
     stopped_at = state["steps"]
-    assert 0 < stopped_at < 400 and stopped_at % params.env.max_steps == 0, stopped_at
-    assert err.strip().splitlines()[-1] == (f"stopped: pretrain stopped by SIGTERM at step {stopped_at} of 400, its "
+    assert 0 < stopped_at < steps and stopped_at % params.env.max_steps == 0, stopped_at
+    assert err.strip().splitlines()[-1] == (f"stopped: pretrain stopped by SIGTERM at step {stopped_at} of {steps}, its "
                                             "checkpoint saved: re-run the stage to continue")
     logged = [int(row["step"]) for row in csv.DictReader((work / "metrics" / "episodes.csv").open())]
     assert logged and logged[-1] == stopped_at  # the episodes up to the stop are logged, none after it
@@ -198,9 +199,9 @@ sys.exit(exit_status(lambda: TrainingRun(params, "pretrain", RunPaths(Path({str(
     assert finished.returncode == 0, finished.stderr[-2000:]
     assert f"resuming from the checkpoint at step {stopped_at}" in finished.stdout
     summary = json.loads((tmp_path / "metrics" / "summary.json").read_text())
-    assert summary["steps"] >= 400 and summary["resumed_from_step"] == stopped_at
+    assert summary["steps"] >= steps and summary["resumed_from_step"] == stopped_at
     logged = [int(row["step"]) for row in csv.DictReader((tmp_path / "metrics" / "episodes.csv").open())]
-    assert logged == sorted(set(logged)) and logged[-1] >= 400
+    assert logged == sorted(set(logged)) and logged[-1] >= steps
 
 
 def test_an_unfinished_run_resumes_whatever_the_worker_count(tiny_params):
@@ -330,7 +331,9 @@ def test_a_ctrl_c_while_workers_validate_still_ends_in_a_checkpoint(tiny_params,
     again in the stage's process, its checkpoint is written, and the stage stops at that episode's end with one line,
     no process left. Without that the stage died of the workers' BrokenProcessPool and lost the steps since its last
     checkpoint; a stop asked for during a round waited for the next episode's end at a rollout's end."""
-    pretrain = dataclasses.replace(tiny_params.pretrain, steps=48, eval_every=24, eval_episodes=60)
+    # 20 episodes: a round of several seconds in 2 workers, long enough for the Ctrl-C to land in it; the round then
+    # runs again in the stage's process, so each episode more costs its time twice.
+    pretrain = dataclasses.replace(tiny_params.pretrain, steps=48, eval_every=24, eval_episodes=20)
     stage = _pretrain_stage_in_its_own_group(dataclasses.replace(tiny_params, pretrain=pretrain, workers=2),
                                              scene_assets, tmp_path)
     deadline = time.monotonic() + 180
