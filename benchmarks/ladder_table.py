@@ -53,8 +53,8 @@ def table(runs: list[dict], by: str = "symmetric_target") -> str:
         cells = [f"**{group}, mean of {len(chosen)}**", "", ""]
         for _, value in columns:
             summary = interval([value(last) for last in chosen])
-            half = summary["ci95_high"] - summary["mean"]
-            cells.append(f"{summary['mean']:.3f} ± {half:.3f}" if summary["n"] > 1 else f"{summary['mean']:.3f}")
+            cells.append(f"{summary['mean']:.3f} ± {summary['ci95_high'] - summary['mean']:.3f}" if summary["n"] > 1
+                         else f"{summary['mean']:.3f}")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

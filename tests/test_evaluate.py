@@ -351,3 +351,6 @@ def test_interval():
     summary = interval([1.0, 2.0, 3.0])
     assert summary["mean"] == 2.0 and summary["std"] == 1.0
     assert summary["ci95_high"] - 2.0 == pytest.approx(4.302653 / np.sqrt(3), rel=1e-5)
+    # Regression: one value gave std 0 and a zero-width interval, in every eval.json and aggregate.json.
+    assert interval([0.4]) == {"mean": 0.4, "std": None, "ci95_low": None, "ci95_high": None, "n": 1}
+    assert interval([])["n"] == 0 and interval([])["ci95_low"] is None

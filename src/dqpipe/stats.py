@@ -19,12 +19,17 @@ def success_key(threshold_m: float) -> str:
 
 
 def interval(values: Sequence[float], confidence: float = 0.95) -> dict:
-    """Mean, sample standard deviation, the t-interval of the mean (``ci95_low``/``ci95_high``) and ``n``."""
+    """Mean, sample standard deviation, the t-interval of the mean (``ci95_low``/``ci95_high``) and ``n``.
+
+    Fewer than two values have no spread: ``std`` and the interval are None (null in JSON), not a zero-width
+    interval that would claim a certainty one value cannot give."""
     values = np.asarray(values, dtype=np.float64)
     n = len(values)
     mean = float(values.mean()) if n else math.nan
-    std = float(values.std(ddof=1)) if n > 1 else 0.0
-    half = float(stats.t.ppf(0.5 + confidence / 2, n - 1) * std / math.sqrt(n)) if n > 1 else 0.0
+    if n < 2:
+        return {"mean": mean, "std": None, "ci95_low": None, "ci95_high": None, "n": n}
+    std = float(values.std(ddof=1))
+    half = float(stats.t.ppf(0.5 + confidence / 2, n - 1) * std / math.sqrt(n))
     return {"mean": mean, "std": std, "ci95_low": mean - half, "ci95_high": mean + half, "n": n}
 
 
