@@ -283,7 +283,8 @@ def test_keypoints_encoder_gives_each_camera_its_own_convolutions():
         ImageEncoder((6, 84, 84), channels=32, pool="keypoints", image_groups=3)
     with pytest.raises(ValueError, match="pool must be one of"):
         ImageEncoder((6, 84, 84), pool="mean")
-    with pytest.raises(ValueError, match="keypoints need conv maps of at least 3x3 positions"):
+    with pytest.raises(ValueError, match="keypoints needs conv maps of at least 3x3 positions, these leave 1x1: "
+                                         "use images of at least 32 px"):
         ImageEncoder((6, 24, 24), channels=12, pool="keypoints", image_groups=3)  # 1x1 maps
 
 

@@ -37,6 +37,8 @@ from torch.nn import functional as F
 DEFAULT_KERNEL_SIZES = (8, 3, 3)
 DEFAULT_STRIDES = (4, 1, 1)
 POOLS = ("flatten", "keypoints")
+POOL_POSITIONS = {"flatten": 1, "keypoints": 3}
+"""The conv-map positions a side each pool needs: a spatial softmax over fewer than 3 says nothing of where."""
 MOMENTS_PER_MAP = 5  # mean x, y; covariance xx, xy, yy
 
 
@@ -53,9 +55,9 @@ def conv_output_hw(
 
 
 def smallest_image(strides: Sequence[int], kernel_sizes: int | Sequence[int], pool: str) -> int:
-    """The smallest square image (pixels a side) whose conv maps keep the positions ``pool`` needs: 1 for
-    ``flatten``, 3 for ``keypoints`` (a spatial softmax over fewer says nothing of where)."""
-    positions = 3 if pool == "keypoints" else 1
+    """The smallest square image (pixels a side) whose conv maps keep the positions ``pool`` needs
+    (:data:`POOL_POSITIONS`)."""
+    positions = POOL_POSITIONS[pool]
     size = 1
     while min(conv_output_hw(size, size, strides, kernel_sizes)) < positions:
         size += 1
@@ -130,18 +132,16 @@ class ImageEncoder(nn.Module):
             raise ValueError(
                 f"encoder kernel_sizes {kernels} and strides {strides} must have one entry per conv layer"
             )
-        out_h, out_w = conv_output_hw(height, width, strides, kernels)
-        if out_h < 1 or out_w < 1:
-            raise ValueError(
-                f"images of {height}x{width} px are too small for conv kernels {kernels} with strides {strides}: "
-                "use fewer layers, smaller kernels or smaller strides"
-            )
         if pool not in POOLS:
             raise ValueError(f"encoder pool must be one of {POOLS}, got {pool!r}")
-        if pool == "keypoints" and min(out_h, out_w) < 3:
+        out_h, out_w = conv_output_hw(height, width, strides, kernels)
+        positions = POOL_POSITIONS[pool]
+        if min(out_h, out_w) < positions:
             raise ValueError(
-                f"keypoints need conv maps of at least 3x3 positions; {height}x{width} px images leave {out_h}x{out_w}: "
-                "use larger images or smaller strides"
+                f"images of {height}x{width} px are too small for conv kernels {kernels} with strides {strides}: "
+                f"{pool} needs conv maps of at least {positions}x{positions} positions, these leave {out_h}x{out_w}: "
+                f"use images of at least {smallest_image(strides, kernels, pool)} px, fewer layers, smaller kernels or "
+                "smaller strides"
             )
         groups = image_groups if pool == "keypoints" else 1
         if in_channels % groups or channels % groups:
