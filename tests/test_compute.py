@@ -39,7 +39,7 @@ def test_precision_resolves_per_machine_and_bf16_is_never_quietly_fp32(native_bf
 
 def test_agent_refuses_bf16_where_the_machine_has_none(monkeypatch):
     """Regression: ``sac.precision: bf16`` on a CPU without native bf16 trained in fp32 and said nothing."""
-    from tests.test_learner import PointReachEnv
+    from point_env import PointReachEnv
 
     monkeypatch.setattr(compute, "bf16_supported", lambda device: False)
     sac = dataclasses.replace(load_params(ROOT / "params.yaml").sac, device="cpu", precision="bf16", buffer_size=100)
