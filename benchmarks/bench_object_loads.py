@@ -54,12 +54,15 @@ def main() -> None:
     catalogue = load_catalogue(args.objects_manifest, sorted(manifest.get("objects", {})))
     first = {object_id: timed_load(info.urdf) for object_id, info in catalogue.items()}
     again = {object_id: timed_load(info.urdf) for object_id, info in catalogue.items()}
-    textures = {json.dumps(entry.get("render_texture_px")) for entry in manifest.get("objects", {}).values()}
+    sizes = {tuple(entry["render_texture_px"]) if entry.get("render_texture_px") else None
+             for entry in manifest.get("objects", {}).values()}
     report = {
         "objects_manifest": str(args.objects_manifest),
         "objects": len(catalogue),
-        # null: converted before the texture had a budget (the scan's own texture).
-        "render_texture_px": [json.loads(size) for size in sorted(textures)],
+        # The render textures' sizes as written (width, height); null: a manifest from before they were recorded
+        # (the scan's own texture), or an object that carries a mean colour instead of a texture.
+        "render_texture_sizes_px": [list(size) if size else None
+                                    for size in sorted(sizes, key=lambda size: (size is None, size or ()))],
         "first_load_ms": {"median": round(statistics.median(first.values()), 1),
                           "total": round(sum(first.values()), 1)},
         "second_load_ms": {"median": round(statistics.median(again.values()), 1)},

@@ -261,7 +261,7 @@ def test_euler_seam_counts_target_poses_that_the_raw_euler_angle_reads_as_2pi(sc
 
 def test_bench_object_loads_prints_the_first_and_second_loads_of_every_object(scene_assets):
     """The test scene's objects (converted with params.yaml's texture budget): the JSON alone on stdout, every
-    object loaded twice, the budget reported as the manifest records it."""
+    object loaded twice, the texture sizes as the manifest records them."""
     result = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_object_loads.py"),
                              "--objects-manifest", str(scene_assets.objects_manifest)],
                             capture_output=True, text=True, timeout=300, cwd=ROOT)
@@ -269,6 +269,6 @@ def test_bench_object_loads_prints_the_first_and_second_loads_of_every_object(sc
     report = json.loads(result.stdout)
     manifest = json.loads(scene_assets.objects_manifest.read_text())
     assert report["objects"] == len(scene_assets.object_ids) == len(manifest["objects"])
-    assert report["render_texture_px"] == sorted(map(list, {tuple(e["render_texture_px"]) for e in manifest["objects"].values()}))
+    assert report["render_texture_sizes_px"] == sorted(map(list, {tuple(e["render_texture_px"]) for e in manifest["objects"].values()}))
     assert report["first_load_ms"]["total"] >= report["first_load_ms"]["median"] > 0
     assert report["second_load_ms"]["median"] > 0 and report["max_rss_mb"] > 0

@@ -236,3 +236,33 @@ def test_a_render_texture_is_area_averaged_to_its_budget_or_copied_within_it(tmp
         copy = tmp_path / f"copy{budget}{suffix}"
         assert write_render_texture(source, copy, budget) == (64, 32)
         assert copy.read_bytes() == source.read_bytes()
+
+
+def test_a_palette_or_alpha_texture_is_averaged_in_the_colours_pybullet_shows(tmp_path):
+    """PyBullet reads a texture's RGB and drops its alpha. Regression: Pillow resizes a palette image by nearest
+    neighbour (a checkerboard came out all black) and an RGBA one premultiplied (transparent black texels vanished,
+    leaving white where the renderer shows grey)."""
+    checkerboard = ((np.indices((32, 64)).sum(axis=0) % 2) * 255).astype(np.uint8)
+    rgb = np.repeat(checkerboard[:, :, None], 3, axis=2)
+    Image.fromarray(rgb).convert("P").save(tmp_path / "palette.png")
+    rgba = np.concatenate([rgb, np.where(checkerboard[:, :, None] == 0, 0, 255).astype(np.uint8)], axis=2)
+    Image.fromarray(rgba, "RGBA").save(tmp_path / "alpha.png")
+    for name in ("palette.png", "alpha.png"):
+        assert write_render_texture(tmp_path / name, tmp_path / f"small_{name}", 16) == (16, 8)
+        with Image.open(tmp_path / f"small_{name}") as small:
+            np.testing.assert_allclose(np.asarray(small.convert("RGB"), dtype=float), 127.5, atol=2.0, err_msg=name)
+
+
+@pytest.mark.parametrize("damage", ["junk", "truncated"])
+def test_an_unreadable_texture_is_one_line_naming_the_fix(tmp_path, damage):
+    """Regression: Pillow's UnidentifiedImageError or "image file is truncated" traceback ended the convert stage."""
+    source = tmp_path / "raw" / "061_foam_brick" / "google_16k" / "texture_map.jpg"
+    source.parent.mkdir(parents=True)
+    Image.fromarray(np.zeros((64, 64, 3), np.uint8) + 90).save(source, quality=95)
+    data = source.read_bytes()
+    source.write_bytes(b"not an image at all" if damage == "junk" else data[: len(data) // 2])
+    for budget in (16, 0):
+        with pytest.raises(AssetError, match=rf"texture {source} is unreadable .*: the scan is corrupt, delete "
+                                             rf"{source.parent.parent} and run `dvc repro fetch`$"):
+            write_render_texture(source, tmp_path / "out.jpg", budget)
+        assert not (tmp_path / "out.jpg").exists()

@@ -177,8 +177,9 @@ def test_encoder_is_resolution_generic():
         out = enc(th.randint(0, 256, (3, *shape), dtype=th.uint8))
         assert out.shape == (3, 10) and out.dtype == th.float32 and out.abs().max() <= 1
     assert ImageEncoder((6, 84, 84)).output_hw == (16, 16)  # the default keeps 16×16 positions at 84 px
-    with pytest.raises(ValueError, match="too small"):
-        ImageEncoder((6, 8, 8))
+    with pytest.raises(ValueError, match="flatten needs conv maps of at least 1x1 positions, these leave 0x0: use images "
+                                         "of at least 24 px"):
+        ImageEncoder((6, 8, 8))  # the layers' sizes 1, -1, -3: printed as 0, not negative
     with pytest.raises(ValueError, match="one entry per conv layer"):
         ImageEncoder((6, 84, 84), strides=(2, 1), kernel_sizes=(3, 3, 3))
 

@@ -161,7 +161,7 @@ TrainingRun(params, "pretrain", RunPaths(Path({str(tmp_path / 'run')!r}), Path({
 def test_sigterm_stops_a_run_at_an_episode_end_with_a_checkpoint_it_resumes_from(tiny_params, scene_assets, tmp_path):
     """A real SIGTERM between validations: the stage saves a checkpoint at the episode's end and exits 130 with
     one line; the re-run continues from that step, not from the last validation."""
-    steps = 160  # the stop 2 s in (below) came at step 48 on a slow 2-core machine: room for a machine 3x as fast
+    steps = 160
     params = dataclasses.replace(tiny_params, pretrain=dataclasses.replace(tiny_params.pretrain, steps=steps, eval_every=steps))
     params_file = tmp_path / "params.json"
     params_file.write_text(json.dumps(dataclasses.asdict(params)))
@@ -179,11 +179,18 @@ sys.exit(exit_status(lambda: TrainingRun(params, "pretrain", RunPaths(Path({str(
     work = TrainingRun(params, "pretrain", RunPaths(tmp_path / "run", tmp_path / "metrics"), scene_dir=scene_assets.scene_dir,
                        objects_manifest=scene_assets.objects_manifest).work_dir
     learning = work / "run" / "tb"  # SB3's logger starts with the training loop
+
+    def logged_bytes() -> int:
+        return sum(path.stat().st_size for path in learning.rglob("events.out.tfevents.*"))
+
     process = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
-    while not learning.exists() and process.poll() is None and time.monotonic() < deadline:
+    started = 0
+    # SB3 logs after every 4th episode (off-policy learn's log_interval): its first log grows the events file. The
+    # stop then comes some episodes in, far before the run's end (and its validation) on a machine of any speed.
+    while process.poll() is None and time.monotonic() < deadline and not (started and logged_bytes() > started):
+        started = started or logged_bytes()
         time.sleep(0.05)
-    time.sleep(2.0)  # some episodes into the run, before its first validation at the run's end
     process.send_signal(signal.SIGTERM)
     out, err = process.communicate(timeout=120)
     assert process.returncode == 130, err[-2000:]

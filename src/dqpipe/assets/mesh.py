@@ -354,21 +354,31 @@ def write_render_texture(source: Path, destination: Path, max_side_px: int) -> t
     pixel integrates over the texels it covers, which the renderer's point sampling of a finer texture does not."""
     from PIL import Image  # stage-time only: the simulator never imports it
 
-    with Image.open(source) as image:
-        size = image.size
-        scale = max_side_px / max(size) if max_side_px else 1.0
-        if scale >= 1.0:
-            shutil.copyfile(source, destination)
-            return size
-        size = (max(1, round(size[0] * scale)), max(1, round(size[1] * scale)))
-        smaller = image.resize(size, Image.Resampling.BOX)
-        options = {"quality": 95} if image.format == "JPEG" else {}
-        smaller.save(destination, format=image.format, **options)
+    smaller = None
+    try:
+        with Image.open(source) as image:
+            image.load()  # decoded whole: a truncated or corrupt texture fails here, in one line, not in the renderer
+            size, image_format = image.size, image.format
+            scale = max_side_px / max(size) if max_side_px else 1.0
+            if scale < 1.0:
+                size = (max(1, round(size[0] * scale)), max(1, round(size[1] * scale)))
+                if image.mode in ("P", "1", "RGBA", "LA", "PA"):
+                    # PyBullet reads RGB and drops alpha; Pillow would resize a palette or 1-bit image by nearest
+                    # neighbour and an alpha one premultiplied: average the colours PyBullet shows.
+                    image = image.convert("RGB")
+                smaller = image.resize(size, Image.Resampling.BOX)
+    except (OSError, Image.DecompressionBombError) as exc:  # UnidentifiedImageError and truncated files are OSErrors
+        raise AssetError(f"texture {source} is unreadable ({exc}): the scan is corrupt, delete {source.parent.parent} "
+                         f"and {FETCH_FIX}") from None
+    if smaller is None:
+        shutil.copyfile(source, destination)
+    else:
+        smaller.save(destination, format=image_format, **({"quality": 95} if image_format == "JPEG" else {}))
     return size
 
 
 def write_render_obj(folder: Path, render: RenderMesh, texture_name: str | None) -> None:
-    """``visual.obj`` + ``visual.mtl`` in ``folder``; the mtl names ``texture_name`` (already copied there)."""
+    """``visual.obj`` + ``visual.mtl`` in ``folder``; the mtl names ``texture_name`` (already written there)."""
     mtl = ["newmtl material_0", "Ka 1 1 1", "Ks 0 0 0"]
     if render.texture == "uv" and texture_name:
         mtl += ["Kd 1 1 1", f"map_Kd {texture_name}"]

@@ -2,7 +2,7 @@
 
 A conv stack (``kernel_sizes``/``strides`` per layer, ``channels`` filters, ReLU), a pool, then
 Linear → LayerNorm → tanh to a ``features_dim`` vector in (-1, 1). The flatten size is computed from
-the image shape, so any resolution the convolutions leave at least 1×1 of works.
+the image shape, so any resolution works whose conv maps keep the positions the pool needs (``POOL_POSITIONS``).
 
 Pools (``pool``):
 - ``flatten``: every position of every map into the linear layer (DrQ / SAC-AE). Its 8 192 × 50 weights can
@@ -36,9 +36,9 @@ from torch.nn import functional as F
 
 DEFAULT_KERNEL_SIZES = (8, 3, 3)
 DEFAULT_STRIDES = (4, 1, 1)
-POOLS = ("flatten", "keypoints")
 POOL_POSITIONS = {"flatten": 1, "keypoints": 3}
 """The conv-map positions a side each pool needs: a spatial softmax over fewer than 3 says nothing of where."""
+POOLS = tuple(POOL_POSITIONS)
 MOMENTS_PER_MAP = 5  # mean x, y; covariance xx, xy, yy
 
 
@@ -139,7 +139,7 @@ class ImageEncoder(nn.Module):
         if min(out_h, out_w) < positions:
             raise ValueError(
                 f"images of {height}x{width} px are too small for conv kernels {kernels} with strides {strides}: "
-                f"{pool} needs conv maps of at least {positions}x{positions} positions, these leave {out_h}x{out_w}: "
+                f"{pool} needs conv maps of at least {positions}x{positions} positions, these leave {max(out_h, 0)}x{max(out_w, 0)}: "
                 f"use images of at least {smallest_image(strides, kernels, pool)} px, fewer layers, smaller kernels or "
                 "smaller strides"
             )
