@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from processes import group_processes, wait_until_group_ends
 
 from dqpipe.env import ReachEnv
 from dqpipe.errors import ConfigError
@@ -197,16 +198,21 @@ def test_ctrl_c_during_an_evaluation_in_workers_gives_one_line_and_leaves_no_pro
          "--metrics-dir", str(tmp_path / "metrics")],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # as in a terminal, not a background job
-    time.sleep(6.0)  # the workers started and some episodes ran (the evaluation takes longer)
-    os.killpg(stage.pid, signal.SIGINT)
-    _, err = stage.communicate(timeout=120)
+    try:
+        deadline = time.monotonic() + 120
+        while len(group_processes(stage.pid)) < 4 and stage.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)  # the stage, its fork server and its 2 workers (a fixed wait landed in a cold setup)
+        time.sleep(1.0)  # some episodes run (the evaluation takes longer)
+        os.killpg(stage.pid, signal.SIGINT)
+        _, err = stage.communicate(timeout=120)
+    finally:
+        if stage.poll() is None:
+            os.killpg(stage.pid, signal.SIGKILL)
     assert stage.returncode == 130, err[-2000:]
     lines = [line for line in err.splitlines() if not line.startswith("pybullet build time")]
     assert lines == ["interrupted: finished outputs are kept; re-run to continue"], err[-2000:]
     assert not (tmp_path / "metrics").exists()
-    time.sleep(0.5)
-    with pytest.raises(ProcessLookupError):  # the group is gone: no worker, no fork server
-        os.killpg(stage.pid, 0)
+    assert wait_until_group_ends(stage.pid) == []  # no worker, no fork server
 
 
 def test_best_fixed_pose_is_the_geometric_median_and_orientation_medoid():

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from processes import group_processes, wait_until_group_ends
 
 from dqpipe.errors import ConfigError, DqpipeError, RunStopped
 from dqpipe.learn.agent import ImageSAC
@@ -245,19 +246,6 @@ def test_the_fingerprint_follows_every_param_and_input_that_shapes_the_run(tiny_
     assert of(tiny_params, data=(scene, tmp_path / "missing.json")) != of(tiny_params)  # and no error: the stage names it
 
 
-def _group_processes(group: int) -> list[int]:
-    """The pids of the live processes of process group ``group`` (from /proc)."""
-    pids = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[2]) == group and fields[0] != "Z":
-            pids.append(int(stat.parent.name))
-    return pids
-
-
 def _pretrain_stage_in_its_own_group(params, scene_assets, tmp_path) -> subprocess.Popen:
     """``stages/pretrain.py`` on ``params`` into ``tmp_path``, leading a process group of its own with Ctrl-C's
     default action, as in a terminal (a background job would ignore it): ``os.killpg`` reaches its workers too."""
@@ -286,7 +274,7 @@ def test_a_stop_while_the_posed_scenes_render_ends_the_stage_in_one_line(tiny_pa
                                              tmp_path)
     deadline = time.monotonic() + 120
     started = 4 if workers > 1 else 1  # the stage (with its fork server and its two workers)
-    while not ((tmp_path / ".run.work").exists() and len(_group_processes(stage.pid)) >= started) \
+    while not ((tmp_path / ".run.work").exists() and len(group_processes(stage.pid)) >= started) \
             and stage.poll() is None and time.monotonic() < deadline:
         time.sleep(0.1)
     time.sleep(1.5)
@@ -307,8 +295,7 @@ def test_a_stop_while_the_posed_scenes_render_ends_the_stage_in_one_line(tiny_pa
     assert f"pretrain: {signum.name}: stopping within this chunk of posed scenes (before the first step: nothing to " \
            "checkpoint)" in out, out[-2000:]
     assert not (tmp_path / "run").exists() and not (tmp_path / "metrics").exists()
-    time.sleep(0.5)
-    assert _group_processes(stage.pid) == []  # no worker, no fork server
+    assert wait_until_group_ends(stage.pid) == []  # no worker, no fork server
 
 
 def test_a_validation_round_is_the_same_for_any_worker_count_and_torch_threads(tiny_params, scene_assets, tmp_path):
@@ -344,7 +331,7 @@ def test_a_ctrl_c_while_workers_validate_still_ends_in_a_checkpoint(tiny_params,
     stage = _pretrain_stage_in_its_own_group(dataclasses.replace(tiny_params, pretrain=pretrain, workers=2),
                                              scene_assets, tmp_path)
     deadline = time.monotonic() + 180
-    while not (list((tmp_path / ".run.work").glob("*/validation_model.zip")) and len(_group_processes(stage.pid)) >= 4) \
+    while not (list((tmp_path / ".run.work").glob("*/validation_model.zip")) and len(group_processes(stage.pid)) >= 4) \
             and stage.poll() is None and time.monotonic() < deadline:  # the stage, its fork server and 2 workers
         time.sleep(0.05)
     time.sleep(0.5)
@@ -364,8 +351,7 @@ def test_a_ctrl_c_while_workers_validate_still_ends_in_a_checkpoint(tiny_params,
     lines = [line for line in err.splitlines() if not line.startswith("pybullet build time")]
     assert lines == ["stopped: pretrain stopped by SIGINT at step 24 of 48, its checkpoint saved: re-run the stage to "
                      "continue"], err[-2000:]
-    time.sleep(0.5)
-    assert _group_processes(stage.pid) == []
+    assert wait_until_group_ends(stage.pid) == []
 
 
 def _parameters(model) -> dict:

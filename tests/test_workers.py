@@ -89,3 +89,28 @@ if __name__ == "__main__":
         for pid in [int(p) for p in pids_file.read_text().split()] if pids_file.exists() else []:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
+
+
+def test_the_fork_server_ends_with_its_owner_even_while_it_imports_its_preload(tmp_path):
+    """Regression: the fork server noticed its owner's end only once its preload (seconds: torch) was imported, so a
+    stage stopped during its setup left the server importing, holding the stage's stdout, after the stage had
+    ended (a CI run's Ctrl-C test found it alive)."""
+    import subprocess
+    import sys
+
+    from processes import wait_until_group_ends
+
+    (tmp_path / "slow_preload.py").write_text("import time\ntime.sleep(60)\n")
+    # On PYTHONPATH: the server imports its preload from the path it starts with, not from its owner's sys.path.
+    path = os.pathsep.join(filter(None, [str(tmp_path), os.environ.get("PYTHONPATH")]))
+    owner = subprocess.Popen(
+        [sys.executable, "-c", "from dqpipe.workers import start_fork_server\nstart_fork_server(['slow_preload'])\n"
+         "print('started')"],
+        stdout=subprocess.PIPE, text=True, start_new_session=True, env={**os.environ, "PYTHONPATH": path})
+    try:
+        assert owner.stdout.readline().strip() == "started"
+        owner.wait(timeout=30)
+        assert wait_until_group_ends(owner.pid, timeout_s=10) == []  # the server, not the 60 s import, decides
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(owner.pid, signal.SIGKILL)

@@ -4,7 +4,8 @@
 each worker gets its own copy (built once, in the worker, so it may load what it needs there). Workers are forked
 by a fork server that imported ``preload`` once: none re-imports torch, and none inherits a thread pool or a
 PyBullet client (the server only imported them; forking a process that has run torch's OpenMP threads is unsafe).
-A Ctrl-C ends the workers at once and quietly; the main process gets the ``KeyboardInterrupt``, alone.
+A Ctrl-C ends the workers at once and quietly; the main process gets the ``KeyboardInterrupt``, alone. The workers
+and their fork server end with the process that started them, however it ends.
 """
 
 from __future__ import annotations
@@ -22,6 +23,9 @@ from multiprocessing import forkserver
 from typing import Any
 
 Submit = Callable[[Any], concurrent.futures.Future]
+
+# The pid of the process that starts the fork server, in the server's environment (dqpipe.fork_server_guard).
+FORK_SERVER_OWNER_ENV = "DQPIPE_FORK_SERVER_OWNER"
 
 
 def worker_count(workers: int, jobs: int) -> int:
@@ -62,7 +66,7 @@ def start_fork_server(preload: Sequence[str] = ()) -> multiprocessing.context.Ba
     context. It imports them in the background: started early (a training stage, before its first validation
     round), its imports overlap the caller's work instead of delaying the first pool."""
     context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(list(preload))
+    context.set_forkserver_preload(["dqpipe.fork_server_guard", *preload])
     _start_fork_server_deaf_to_ctrl_c()
     return context
 
@@ -126,15 +130,32 @@ def _run_in_worker(job: Any) -> Any:
 
 def _start_fork_server_deaf_to_ctrl_c() -> None:
     """Start the fork server with SIGINT ignored, which it and the workers it forks inherit until they set their
-    own handler: a Ctrl-C while it imports, or while a worker starts, would print their tracebacks."""
+    own handler: a Ctrl-C while it imports, or while a worker starts, would print their tracebacks. It is told this
+    process's pid, to end with it (dqpipe.fork_server_guard)."""
     if threading.current_thread() is not threading.main_thread():
-        forkserver.ensure_running()  # only the main thread may change a signal's handler
+        with _owner_in_environment():
+            forkserver.ensure_running()  # only the main thread may change a signal's handler
         return
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        forkserver.ensure_running()
+        with _owner_in_environment():
+            forkserver.ensure_running()
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+@contextlib.contextmanager
+def _owner_in_environment() -> Iterator[None]:
+    """This process's pid in the environment of what it starts inside, and in no other's."""
+    before = os.environ.get(FORK_SERVER_OWNER_ENV)
+    os.environ[FORK_SERVER_OWNER_ENV] = str(os.getpid())
+    try:
+        yield
+    finally:
+        if before is None:
+            del os.environ[FORK_SERVER_OWNER_ENV]
+        else:
+            os.environ[FORK_SERVER_OWNER_ENV] = before
 
 
 @contextlib.contextmanager
