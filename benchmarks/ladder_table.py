@@ -3,7 +3,11 @@
 alone.
 
     python benchmarks/ladder_table.py results/symmetric-target-ladder/*.json
-    python benchmarks/ladder_table.py --by reward results/euler-seam-ladder/*.json
+    python benchmarks/ladder_table.py --by reward --baselines results/euler-seam-ladder/baselines.json \
+        results/euler-seam-ladder/*-s*.json
+
+``--baselines``: a ``ladder_baselines.py`` file; its do-nothing, blind and oracle rows, on the same episodes, go
+under the runs (basic columns only).
 
 ``--footprint --near-jump`` runs (every run given) get the columns below; other runs the basic ones (``BASIC``).
 
@@ -40,8 +44,13 @@ def near_jump_run(run: dict) -> bool:
     return bool(run.get("footprint")) and "turned_near_jump" in run["validation"][-1]
 
 
-def table(runs: list[dict], by: str = "symmetric_target") -> str:
+BASELINES = {"do_nothing": "do nothing (stays home)", "blind": "blind (one fixed pose)", "oracle": "scripted oracle"}
+
+
+def table(runs: list[dict], by: str = "symmetric_target", baselines: dict | None = None) -> str:
     columns = COLUMNS if all(near_jump_run(run) for run in runs) else BASIC
+    if baselines is not None and columns is not BASIC:
+        raise ValueError("baselines have the basic columns only: leave out --baselines for --footprint --near-jump runs")
     final = [(run, run["validation"][-1]) for run in runs]
     head = [by.replace("_", " "), "seed", "steps", *(name for name, _ in columns)]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -56,6 +65,10 @@ def table(runs: list[dict], by: str = "symmetric_target") -> str:
             cells.append(f"{summary['mean']:.3f} ± {summary['ci95_high'] - summary['mean']:.3f}" if summary["n"] > 1
                          else f"{summary['mean']:.3f}")
         lines.append("| " + " | ".join(cells) + " |")
+    for name, label in BASELINES.items() if baselines is not None else ():
+        summary = baselines["baselines"][name]
+        cells = [f"*{label}*", "", ""] + [f"{value(summary):.3f}" for _, value in columns]
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -63,14 +76,33 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("runs", nargs="+", type=Path, help="ladder_state_sac.py --out files")
     parser.add_argument("--by", default="symmetric_target", help="the run field to group by (e.g. reward)")
+    parser.add_argument("--baselines", type=Path, default=None, help="a ladder_baselines.py --out file")
     args = parser.parse_args()
     runs = [json.loads(path.read_text()) for path in args.runs]
+    misplaced = [str(path) for path, run in zip(args.runs, runs) if run.get("benchmark") != "ladder_state_sac"]
+    if misplaced:
+        print(f"error: {', '.join(misplaced)}: not ladder_state_sac.py output (a baselines file goes to --baselines)",
+              file=sys.stderr)
+        return 2
+    baselines = json.loads(args.baselines.read_text()) if args.baselines else None
+    if baselines is not None and baselines.get("benchmark") != "ladder_baselines":
+        print(f"error: {args.baselines}: not ladder_baselines.py output", file=sys.stderr)
+        return 2
+    episodes = {run["episodes"] for run in runs} | ({baselines["episodes"]} if baselines else set())
+    if len(episodes) > 1:
+        print(f"error: the runs and baselines validate on different episode counts {sorted(episodes)}: compare like "
+              "with like", file=sys.stderr)
+        return 2
     unusable = [str(path) for path, run in zip(args.runs, runs) if args.by not in run]
     if unusable:
         print(f"error: no {args.by!r} in {', '.join(unusable)}: pass --by a field of ladder_state_sac.py's JSON",
               file=sys.stderr)
         return 2
-    print(table(runs, args.by))
+    try:
+        print(table(runs, args.by, baselines))
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -228,6 +228,60 @@ def test_the_state_ladder_on_the_footprint_splits_its_validation_by_the_home_tar
     assert len(rows) == 2 and f"{final['angle_error_equivalent_rad']:.3f}" in rows[0]
 
 
+def test_ladder_baselines_run_the_evaluate_stage_s_baselines_on_the_ladder_s_episodes(scene_assets, base_params,
+                                                                                     tmp_path):
+    """``ladder_baselines.py``: do nothing, blind and the oracle on the ladder's validation episodes, the blind pose
+    the evaluate stage's; ``ladder_table.py --baselines`` refuses a file of the wrong kind or of other episodes."""
+    import dataclasses
+
+    from dqpipe.evaluate import blind_fixed_pose
+
+    objects = scene_assets.object_ids
+    out = tmp_path / "baselines.json"
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "ladder_baselines.py"), "--out", str(out),
+         "--scene-dir", str(scene_assets.scene_dir), "--objects-manifest", str(scene_assets.objects_manifest),
+         "--set", f"objects.train=[{','.join(objects)}]", "objects.held_out=[]", f"objects.pretrain={objects[0]}",
+         "evaluate.episodes=3", "evaluate.blind_episodes=4"],
+        capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert result.returncode == 0, result.stderr[-2000:]
+    report = json.loads(out.read_text())
+    assert report["episodes"] == 3 and report["objects"] == list(objects)
+    baselines = report["baselines"]
+    assert baselines["oracle"]["linear_error_m"] < 0.02 < baselines["do_nothing"]["linear_error_m"]
+    params = dataclasses.replace(base_params, objects=dataclasses.replace(
+        base_params.objects, train=objects, held_out=(), pretrain=objects[:1]),
+        evaluate=dataclasses.replace(base_params.evaluate, episodes=3, blind_episodes=4))
+    position, quat = blind_fixed_pose(params, scene_dir=scene_assets.scene_dir,
+                                      objects_manifest=scene_assets.objects_manifest)
+    assert report["blind_pose"] == {"position_m": position.tolist(), "quat_xyzw": quat.tolist()}
+
+    def ladder_table(*arguments):
+        return subprocess.run([sys.executable, str(ROOT / "benchmarks" / "ladder_table.py"), *map(str, arguments)],
+                              capture_output=True, text=True, timeout=120, cwd=ROOT)
+
+    committed = ROOT / "results" / "euler-seam-ladder" / "dq-s1.json"  # 50 episodes
+    for arguments, message in (((out,), "not ladder_state_sac.py output"),
+                               (("--baselines", committed, committed), "not ladder_baselines.py output"),
+                               (("--baselines", out, committed), "different episode counts [3, 50]")):
+        refused = ladder_table(*arguments)
+        assert refused.returncode == 2 and message in refused.stderr and len(refused.stderr.splitlines()) == 1, \
+            refused.stderr
+
+
+def test_the_euler_seam_ladder_table_is_the_one_its_json_files_make():
+    """``results/euler-seam-ladder/table.md`` is written by ``ladder_table.py`` from the folder's files, never by
+    hand: the runs, then the baselines on the same 50 episodes."""
+    folder = ROOT / "results" / "euler-seam-ladder"
+    table = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "ladder_table.py"), "--by", "reward", "--baselines",
+         str(folder / "baselines.json"), *map(str, sorted(folder.glob("*-s*.json")))],
+        capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert table.returncode == 0, table.stderr
+    assert table.stdout == (folder / "table.md").read_text()
+    assert "| *scripted oracle* |" in table.stdout
+
+
 def test_euler_seam_counts_target_poses_that_the_raw_euler_angle_reads_as_2pi(scene_assets, tmp_path):
     """The committed runs' rows and two oracle episodes in the env: every count within its total, and the seam
     itself, a tool a hair either side of roll π, read ~2π by the raw Euler angle and ~0 once wrapped."""

@@ -87,6 +87,21 @@ def sample_targets(env, specs: Sequence[EpisodeSpec]) -> list[tuple[np.ndarray, 
     return targets
 
 
+def blind_fixed_pose(params, *, scene_dir, objects_manifest) -> tuple[np.ndarray, np.ndarray]:
+    """The blind baseline's pose (base frame; position m, quat_xyzw): the best fixed pose of
+    ``evaluate.blind_episodes`` training-distribution episodes that are not the evaluation list."""
+    from dqpipe.env import ReachEnv
+
+    env = ReachEnv(reward=params.reward, object_ids=params.objects.train, params=params, scene_dir=scene_dir,
+                   objects_manifest=objects_manifest, observation="state")
+    try:
+        specs = episode_list(params.evaluate.episode_seed + 2, params.evaluate.blind_episodes, params.objects.train,
+                             params.scene.spawn_center_xy_m, params.scene.spawn_half_extent_m)
+        return best_fixed_pose(sample_targets(env, specs))
+    finally:
+        env.close()
+
+
 def recording(policy: Policy, frames: list) -> Policy:
     """``policy`` that also keeps each observation's images (for the camera check)."""
 
@@ -335,26 +350,18 @@ def evaluate_agent(params, model_path, *, scene_dir, objects_manifest) -> tuple[
     the same figures for each object (``eval_per_object.json``); ``rows`` one dict per episode and policy
     (``eval_episodes.csv``).
     """
-    from dqpipe.env import ReachEnv
     from dqpipe.errors import AssetError
 
     model_path = Path(model_path)
     if not model_path.exists():
         raise AssetError(f"{model_path} not found: run `dvc repro finetune` first")
     started = time.perf_counter()
-    scene = params.scene
     splits = [("train", tuple(params.objects.train))]
     splits += [("held_out", tuple(params.objects.held_out))] if params.objects.held_out else []
     specs = {split: evaluation_episodes(params, object_ids) for split, object_ids in splits}
     runner = EpisodeRunner(EvaluationSetup(params, model_path, Path(scene_dir), Path(objects_manifest)))
     runner.load_agent()  # here, before any worker starts: a model that does not fit the params fails in one line
-    # The blind pose: from training-distribution episodes that are not the evaluation list.
-    state_env = ReachEnv(reward=params.reward, object_ids=params.objects.train, params=params, scene_dir=scene_dir,
-                         objects_manifest=objects_manifest, observation="state")
-    blind_specs = episode_list(params.evaluate.episode_seed + 2, params.evaluate.blind_episodes, params.objects.train,
-                               scene.spawn_center_xy_m, scene.spawn_half_extent_m)
-    blind_position, blind_quat = best_fixed_pose(sample_targets(state_env, blind_specs))
-    state_env.close()
+    blind_position, blind_quat = blind_fixed_pose(params, scene_dir=scene_dir, objects_manifest=objects_manifest)
     blind_pose = (tuple(blind_position.tolist()), tuple(blind_quat.tolist()))
 
     jobs = sum(len(split_specs) for split_specs in specs.values()) * 4 + len(specs["train"])
