@@ -7,7 +7,8 @@ alone.
         results/euler-seam-ladder/*-s*.json
 
 ``--baselines``: a ``ladder_baselines.py`` file; its do-nothing, blind and oracle rows, on the same episodes, go
-under the runs (basic columns only).
+under the runs (basic columns only). ``--compare A:B`` (repeatable): per pair of ``--by`` values, the difference of the means
+(A − B) and Welch's two-sided p over their seeds (``dqpipe.report.statistics.welch_p``; "–" where neither varies).
 
 ``--footprint --near-jump`` runs (every run given) get the columns below; other runs the basic ones (``BASIC``).
 
@@ -21,6 +22,9 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
+from dqpipe.report.statistics import welch_p
 from dqpipe.stats import interval
 
 COLUMNS = (
@@ -47,7 +51,8 @@ def near_jump_run(run: dict) -> bool:
 BASELINES = {"do_nothing": "do nothing (stays home)", "blind": "blind (one fixed pose)", "oracle": "scripted oracle"}
 
 
-def table(runs: list[dict], by: str = "symmetric_target", baselines: dict | None = None) -> str:
+def table(runs: list[dict], by: str = "symmetric_target", baselines: dict | None = None,
+          compare: tuple[tuple[str, str], ...] = ()) -> str:
     columns = COLUMNS if all(near_jump_run(run) for run in runs) else BASIC
     if baselines is not None and columns is not BASIC:
         raise ValueError("baselines have the basic columns only: leave out --baselines for --footprint --near-jump runs")
@@ -65,6 +70,17 @@ def table(runs: list[dict], by: str = "symmetric_target", baselines: dict | None
             cells.append(f"{summary['mean']:.3f} ± {summary['ci95_high'] - summary['mean']:.3f}" if summary["n"] > 1
                          else f"{summary['mean']:.3f}")
         lines.append("| " + " | ".join(cells) + " |")
+    for a, b in compare:
+        values = {group: [last for run, last in final if str(run[by]) == group] for group in (a, b)}
+        if min(len(chosen) for chosen in values.values()) < 2:
+            raise ValueError(f"--compare {a}:{b} needs two seeds or more of each ({by} values: "
+                             f"{', '.join(sorted({str(run[by]) for run in runs}))})")
+        cells = [f"*{a} − {b} (Welch p)*", "", ""]
+        for _, value in columns:
+            left, right = ([value(last) for last in values[group]] for group in (a, b))
+            p = welch_p(left, right)
+            cells.append(f"{np.mean(left) - np.mean(right):+.3f} (p {'–' if np.isnan(p) else f'{p:.2g}'})")
+        lines.append("| " + " | ".join(cells) + " |")
     for name, label in BASELINES.items() if baselines is not None else ():
         summary = baselines["baselines"][name]
         cells = [f"*{label}*", "", ""] + [f"{value(summary):.3f}" for _, value in columns]
@@ -77,6 +93,8 @@ def main() -> int:
     parser.add_argument("runs", nargs="+", type=Path, help="ladder_state_sac.py --out files")
     parser.add_argument("--by", default="symmetric_target", help="the run field to group by (e.g. reward)")
     parser.add_argument("--baselines", type=Path, default=None, help="a ladder_baselines.py --out file")
+    parser.add_argument("--compare", action="append", default=[], metavar="A:B",
+                        help="a pair of --by values to compare (repeat for more)")
     args = parser.parse_args()
     runs = [json.loads(path.read_text()) for path in args.runs]
     misplaced = [str(path) for path, run in zip(args.runs, runs) if run.get("benchmark") != "ladder_state_sac"]
@@ -98,8 +116,12 @@ def main() -> int:
         print(f"error: no {args.by!r} in {', '.join(unusable)}: pass --by a field of ladder_state_sac.py's JSON",
               file=sys.stderr)
         return 2
+    pairs = tuple(tuple(pair.split(":")) for pair in args.compare)
+    if any(len(pair) != 2 for pair in pairs):
+        print(f"error: --compare takes A:B pairs of {args.by} values, got {' '.join(args.compare)}", file=sys.stderr)
+        return 2
     try:
-        print(table(runs, args.by, baselines))
+        print(table(runs, args.by, baselines, pairs))
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

@@ -263,7 +263,9 @@ def test_ladder_baselines_run_the_evaluate_stage_s_baselines_on_the_ladder_s_epi
     committed = ROOT / "results" / "euler-seam-ladder" / "dq-s1.json"  # 50 episodes
     for arguments, message in (((out,), "not ladder_state_sac.py output"),
                                (("--baselines", committed, committed), "not ladder_baselines.py output"),
-                               (("--baselines", out, committed), "different episode counts [3, 50]")):
+                               (("--baselines", out, committed), "different episode counts [3, 50]"),
+                               (("--by", "reward", "--compare", "dq", committed), "--compare takes A:B pairs"),
+                               (("--by", "reward", "--compare", "dq:euler", committed), "needs two seeds or more")):
         refused = ladder_table(*arguments)
         assert refused.returncode == 2 and message in refused.stderr and len(refused.stderr.splitlines()) == 1, \
             refused.stderr
@@ -271,11 +273,12 @@ def test_ladder_baselines_run_the_evaluate_stage_s_baselines_on_the_ladder_s_epi
 
 def test_the_euler_seam_ladder_table_is_the_one_its_json_files_make():
     """``results/euler-seam-ladder/table.md`` is written by ``ladder_table.py`` from the folder's files, never by
-    hand: the runs, then the baselines on the same 50 episodes."""
+    hand: the runs, DQ against both Euler measures, then the baselines on the same 50 episodes."""
     folder = ROOT / "results" / "euler-seam-ladder"
     table = subprocess.run(
         [sys.executable, str(ROOT / "benchmarks" / "ladder_table.py"), "--by", "reward", "--baselines",
-         str(folder / "baselines.json"), *map(str, sorted(folder.glob("*-s*.json")))],
+         str(folder / "baselines.json"), "--compare", "dq:euler_wrapped", "--compare", "dq:euler",
+         *map(str, sorted(folder.glob("*-s*.json")))],
         capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert table.returncode == 0, table.stderr
     assert table.stdout == (folder / "table.md").read_text()
