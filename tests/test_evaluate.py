@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 from processes import group_processes, wait_until_group_ends
 
 from dqpipe.env import ReachEnv
@@ -360,3 +362,15 @@ def test_interval():
     # Regression: one value gave std 0 and a zero-width interval, in every eval.json and aggregate.json.
     assert interval([0.4]) == {"mean": 0.4, "std": None, "ci95_low": None, "ci95_high": None, "n": 1}
     assert interval([])["n"] == 0 and interval([])["ci95_low"] is None
+
+
+@given(st.lists(st.floats(-1e3, 1e3), min_size=2, max_size=200), st.sampled_from([0.9, 0.95, 0.99]))
+def test_the_interval_is_scipy_s_t_interval_to_the_bit(values, confidence):
+    """The t quantile comes from ``scipy.special.stdtrit``, so that no stage imports scipy.stats: the same numbers
+    as ``scipy.stats.t.ppf``, so no committed figure changes."""
+    from scipy import stats
+
+    summary = interval(values, confidence)
+    n = len(values)
+    half = float(stats.t.ppf(0.5 + confidence / 2, n - 1) * np.std(values, ddof=1) / np.sqrt(n))
+    assert summary["ci95_high"] == summary["mean"] + half and summary["ci95_low"] == summary["mean"] - half

@@ -10,7 +10,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-from scipy import stats
+from scipy import special
 
 
 def success_key(threshold_m: float) -> str:
@@ -29,7 +29,9 @@ def interval(values: Sequence[float], confidence: float = 0.95) -> dict:
     if n < 2:
         return {"mean": mean, "std": None, "ci95_low": None, "ci95_high": None, "n": n}
     std = float(values.std(ddof=1))
-    half = float(stats.t.ppf(0.5 + confidence / 2, n - 1) * std / math.sqrt(n))
+    # Student's t quantile, as scipy.stats.t.ppf computes it; importing scipy.stats would slow every stage's start
+    # (benchmarks/RESULTS.md, "Stage start-up").
+    half = float(special.stdtrit(n - 1, 0.5 + confidence / 2) * std / math.sqrt(n))
     return {"mean": mean, "std": std, "ci95_low": mean - half, "ci95_high": mean + half, "n": n}
 
 
