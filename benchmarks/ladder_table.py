@@ -96,36 +96,43 @@ def main() -> int:
     parser.add_argument("--compare", action="append", default=[], metavar="A:B",
                         help="a pair of --by values to compare (repeat for more)")
     args = parser.parse_args()
-    runs = [json.loads(path.read_text()) for path in args.runs]
-    misplaced = [str(path) for path, run in zip(args.runs, runs) if run.get("benchmark") != "ladder_state_sac"]
-    if misplaced:
-        print(f"error: {', '.join(misplaced)}: not ladder_state_sac.py output (a baselines file goes to --baselines)",
-              file=sys.stderr)
-        return 2
-    baselines = json.loads(args.baselines.read_text()) if args.baselines else None
-    if baselines is not None and baselines.get("benchmark") != "ladder_baselines":
-        print(f"error: {args.baselines}: not ladder_baselines.py output", file=sys.stderr)
-        return 2
-    episodes = {run["episodes"] for run in runs} | ({baselines["episodes"]} if baselines else set())
-    if len(episodes) > 1:
-        print(f"error: the runs and baselines validate on different episode counts {sorted(episodes)}: compare like "
-              "with like", file=sys.stderr)
-        return 2
-    unusable = [str(path) for path, run in zip(args.runs, runs) if args.by not in run]
-    if unusable:
-        print(f"error: no {args.by!r} in {', '.join(unusable)}: pass --by a field of ladder_state_sac.py's JSON",
-              file=sys.stderr)
-        return 2
-    pairs = tuple(tuple(pair.split(":")) for pair in args.compare)
-    if any(len(pair) != 2 for pair in pairs):
-        print(f"error: --compare takes A:B pairs of {args.by} values, got {' '.join(args.compare)}", file=sys.stderr)
-        return 2
     try:
-        print(table(runs, args.by, baselines, pairs))
+        print(table_of_files(args.runs, args.by, args.baselines, args.compare))
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     return 0
+
+
+def read_json(path: Path, benchmark: str, hint: str = "") -> dict:
+    """The JSON object ``path`` holds, which ``benchmark`` (``ladder_state_sac``, ``ladder_baselines``) wrote; a
+    ValueError that names the path and the fix otherwise."""
+    try:
+        content = json.loads(path.read_text())
+    except OSError as error:
+        raise ValueError(f"{path}: {error.strerror.lower()}: give a {benchmark}.py --out file") from None
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path} is not JSON ({error.msg}): give a {benchmark}.py --out file") from None
+    if not isinstance(content, dict) or content.get("benchmark") != benchmark:
+        raise ValueError(f"{path}: not {benchmark}.py output{hint}")
+    return content
+
+
+def table_of_files(run_paths: list[Path], by: str, baselines_path: Path | None, compare: list[str]) -> str:
+    """:func:`table` of the files; a ValueError (one line) for a file or an option it cannot use."""
+    runs = [read_json(path, "ladder_state_sac", " (a baselines file goes to --baselines)") for path in run_paths]
+    baselines = read_json(baselines_path, "ladder_baselines") if baselines_path else None
+    episodes = {run["episodes"] for run in runs} | ({baselines["episodes"]} if baselines else set())
+    if len(episodes) > 1:
+        raise ValueError(f"the runs and baselines validate on different episode counts {sorted(episodes)}: compare "
+                         "like with like")
+    unusable = [str(path) for path, run in zip(run_paths, runs) if by not in run]
+    if unusable:
+        raise ValueError(f"no {by!r} in {', '.join(unusable)}: pass --by a field of ladder_state_sac.py's JSON")
+    pairs = tuple(tuple(pair.split(":")) for pair in compare)
+    if any(len(pair) != 2 for pair in pairs):
+        raise ValueError(f"--compare takes A:B pairs of {by} values, got {' '.join(compare)}")
+    return table(runs, by, baselines, pairs)
 
 
 if __name__ == "__main__":

@@ -265,7 +265,9 @@ def test_ladder_baselines_run_the_evaluate_stage_s_baselines_on_the_ladder_s_epi
                                (("--baselines", committed, committed), "not ladder_baselines.py output"),
                                (("--baselines", out, committed), "different episode counts [3, 50]"),
                                (("--by", "reward", "--compare", "dq", committed), "--compare takes A:B pairs"),
-                               (("--by", "reward", "--compare", "dq:euler", committed), "needs two seeds or more")):
+                               (("--by", "reward", "--compare", "dq:euler", committed), "needs two seeds or more"),
+                               (("--baselines", tmp_path / "missing.json", committed), "no such file or directory"),
+                               ((ROOT / "README.md",), "is not JSON")):
         refused = ladder_table(*arguments)
         assert refused.returncode == 2 and message in refused.stderr and len(refused.stderr.splitlines()) == 1, \
             refused.stderr
