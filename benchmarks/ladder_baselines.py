@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dqpipe.cli import add_scene_options, exit_status
+from dqpipe.cli import add_scene_options, check_output_file, exit_status
 from dqpipe.env import ReachEnv
 from dqpipe.evaluate import (blind_fixed_pose, do_nothing_policy, evaluation_episodes, fixed_pose_policy, oracle_policy,
                              run_episodes)
@@ -41,6 +41,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     add_scene_options(parser, ROOT, "evaluate.episodes=10")
     args = parser.parse_args()
+    check_output_file(args.out)
     params = params_with(args.params, args.assignments)
     scene = {"scene_dir": args.scene_dir, "objects_manifest": args.objects_manifest}
     objects = params.objects.train

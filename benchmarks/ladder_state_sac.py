@@ -29,7 +29,7 @@ import torch  # noqa: E402
 from stable_baselines3 import SAC  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 
-from dqpipe.cli import add_scene_options, exit_status  # noqa: E402
+from dqpipe.cli import add_scene_options, check_output_file, exit_status  # noqa: E402
 from dqpipe.env import ReachEnv  # noqa: E402
 from dqpipe.evaluate import run_episodes, summarize_reach  # noqa: E402
 from dqpipe.profile import params_with  # noqa: E402
@@ -183,6 +183,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.relative and args.footprint:
         parser.error("--relative and --footprint are two states: give one")
+    check_output_file(args.out)
     torch.set_num_threads(1)
     params = params_with(args.params, args.assignments)
     params = dataclasses.replace(params, reward_form=args.reward_form)

@@ -110,6 +110,20 @@ def test_a_benchmark_given_bad_params_prints_one_line_not_a_traceback():
     assert line.startswith("error: objects.pretrain=") and "objects.train" in line
 
 
+@pytest.mark.parametrize("benchmark", ["ladder_state_sac.py", "ladder_baselines.py"])
+def test_a_benchmark_refuses_an_out_file_it_could_not_write_before_it_runs(benchmark, tmp_path):
+    """Regression: an ``--out`` in a folder that does not exist ended a run of minutes in a FileNotFoundError
+    traceback, its JSON lost; now one line, exit 2, before any env is built."""
+    (tmp_path / "a-folder").mkdir()
+    for out, message in ((tmp_path / "missing" / "run.json", "does not exist: create it or give another path"),
+                         (tmp_path / "a-folder", "is a directory: give a file name")):
+        result = subprocess.run([sys.executable, str(ROOT / "benchmarks" / benchmark), "--out", str(out)],
+                                capture_output=True, text=True, cwd=ROOT, timeout=120)
+        assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+        [line] = [line for line in result.stderr.splitlines() if not line.startswith("pybullet build time")]
+        assert line.startswith(f"error: --out {out}") and message in line, line
+
+
 def test_grasp_falls_counts_objects_off_the_table_by_whether_the_hand_had_them(tmp_path):
     """A run folder's evaluation rows: one lifted, one pushed off the table, one squeezed out after a grip of
     two fingers, one that sank 1 cm; the run's own ``evaluate.grasp.min_fingers`` (3) decides what a grip is."""

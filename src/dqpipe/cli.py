@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
 
 from dqpipe.config import Params, load_params
-from dqpipe.errors import DqpipeError, RunStopped
+from dqpipe.errors import ConfigError, DqpipeError, RunStopped
 
 
 def exit_status(action: Callable[[], None]) -> int:
@@ -58,3 +59,18 @@ def add_scene_options(parser: argparse.ArgumentParser, root: Path, example: str)
                         help=f"params overrides, e.g. {example} (as `python -m dqpipe.profile --set`)")
     parser.add_argument("--scene-dir", type=Path, default=root / "data" / "scene")
     parser.add_argument("--objects-manifest", type=Path, default=root / "data" / "ycb" / "objects.json")
+
+
+def check_output_file(path: Path | None, option: str = "--out") -> None:
+    """Refuse, before any work, an output file that could not be written at the end: a run of minutes would
+    otherwise end in a traceback, its result lost. ``None``: no file asked for."""
+    if path is None:
+        return
+    path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"{option} {path} is a directory: give a file name")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise ConfigError(f"{option} {path}: the folder {parent} does not exist: create it or give another path")
+    if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise ConfigError(f"{option} {path} is not writable: give another path")
