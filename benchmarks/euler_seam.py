@@ -28,6 +28,7 @@ import numpy as np
 from dqpipe import rewards
 from dqpipe.cli import add_scene_options, exit_status
 from dqpipe.env import ReachEnv
+from dqpipe.errors import ConfigError
 from dqpipe.evaluate import evaluation_episodes, oracle_policy
 from dqpipe.profile import params_with
 
@@ -40,8 +41,9 @@ def finished_runs(run_dirs: list[Path]) -> dict:
     out = {}
     for run_dir in run_dirs:
         path = run_dir / "metrics" / "eval_episodes.csv"
-        if not path.exists():
-            continue
+        if not path.exists():  # skipped silently, a mistyped folder gave a result without its run
+            raise ConfigError(f"--runs {run_dir}: no {path.relative_to(run_dir)} there: give finished run folders "
+                              "(a run folder of results/paper-budget/runs/ or of scripts/exp-export)")
         rows = [r for r in csv.DictReader(path.open()) if r["split"] == "train"]
         per_policy = {}
         for policy in sorted({r["policy"] for r in rows}):

@@ -124,6 +124,17 @@ def test_a_benchmark_refuses_an_out_file_it_could_not_write_before_it_runs(bench
         assert line.startswith(f"error: --out {out}") and message in line, line
 
 
+def test_euler_seam_refuses_a_folder_that_is_no_finished_run(tmp_path):
+    """Regression: a folder without ``metrics/eval_episodes.csv`` (a typo, an unfinished run) was skipped in
+    silence, and the JSON read as if the run had been counted."""
+    (tmp_path / "dq-s1").mkdir()
+    result = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "euler_seam.py"), "--runs", str(tmp_path / "dq-s1"),
+                             "--episodes", "0"], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    [line] = [line for line in result.stderr.splitlines() if not line.startswith("pybullet build time")]
+    assert line.startswith(f"error: --runs {tmp_path / 'dq-s1'}: no metrics/eval_episodes.csv there"), line
+
+
 def test_grasp_falls_counts_objects_off_the_table_by_whether_the_hand_had_them(tmp_path):
     """A run folder's evaluation rows: one lifted, one pushed off the table, one squeezed out after a grip of
     two fingers, one that sank 1 cm; the run's own ``evaluate.grasp.min_fingers`` (3) decides what a grip is."""
