@@ -18,7 +18,6 @@ Run from the repository root after ``dvc repro scene``:
 """
 
 import argparse
-import csv
 import json
 import time
 from pathlib import Path
@@ -28,9 +27,9 @@ import numpy as np
 from dqpipe import rewards
 from dqpipe.cli import add_scene_options, exit_status
 from dqpipe.env import ReachEnv
-from dqpipe.errors import ConfigError
 from dqpipe.evaluate import evaluation_episodes, oracle_policy
 from dqpipe.profile import params_with
+from dqpipe.tables import read_run_episodes
 
 ROOT = Path(__file__).resolve().parents[1]
 AT_TARGET_RAD = 0.1  # "at its target": a geodesic angle below this
@@ -40,11 +39,7 @@ def finished_runs(run_dirs: list[Path]) -> dict:
     """Per run and policy (training objects): episodes, and the share at their target that read above π."""
     out = {}
     for run_dir in run_dirs:
-        path = run_dir / "metrics" / "eval_episodes.csv"
-        if not path.exists():  # skipped silently, a mistyped folder gave a result without its run
-            raise ConfigError(f"--runs {run_dir}: no {path.relative_to(run_dir)} there: give finished run folders "
-                              "(a run folder of results/paper-budget/runs/ or of scripts/exp-export)")
-        rows = [r for r in csv.DictReader(path.open()) if r["split"] == "train"]
+        rows = [r for r in read_run_episodes(run_dir) if r["split"] == "train"]  # a folder without: one line
         per_policy = {}
         for policy in sorted({r["policy"] for r in rows}):
             own = [r for r in rows if r["policy"] == policy]

@@ -11,7 +11,6 @@ It reads ``metrics/eval_episodes.csv`` and ``params.yaml`` of each run folder an
 
 import argparse
 import collections
-import csv
 import json
 from pathlib import Path
 
@@ -19,7 +18,7 @@ import yaml
 
 from dqpipe.cli import exit_status
 from dqpipe.config import GRASP_BEFORE_PARAMS
-from dqpipe.errors import ConfigError
+from dqpipe.tables import read_run_episodes
 
 
 def min_fingers(run_dir: Path) -> int:
@@ -54,11 +53,7 @@ def main() -> None:
     args = parser.parse_args()
     per_run = {}
     for run_dir in args.runs:
-        episodes = run_dir / "metrics" / "eval_episodes.csv"
-        if not episodes.exists():
-            raise ConfigError(f"{episodes} not found: pass run folders of finished runs (results/paper-budget/runs/*/)")
-        with episodes.open() as handle:
-            rows = [r for r in csv.DictReader(handle) if r.get("grasp_lift_m")]
+        rows = [r for r in read_run_episodes(run_dir) if r.get("grasp_lift_m")]
         per_run[run_dir.name] = count_falls(rows, min_fingers(run_dir), args.drop_m)
     total = {key: sum(run[key] for run in per_run.values())
              for key in ("episodes", "fell_off_table", "gripped_then_fell", "successes_among_falls")}

@@ -12,7 +12,6 @@ repository root after ``dvc repro scene``:
 """
 
 import argparse
-import csv
 import json
 import math
 from pathlib import Path
@@ -22,14 +21,14 @@ import numpy as np
 from dqpipe.cli import exit_status
 from dqpipe.config import load_params
 from dqpipe.env import ReachEnv
+from dqpipe.tables import read_run_episodes
 from dqpipe.task import NEAR_TARGET_JUMP_RAD, EpisodeSpec, target_switch_margin
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def agent_rows(run_dir: Path) -> list[dict]:
-    with (run_dir / "metrics" / "eval_episodes.csv").open() as handle:
-        return [r for r in csv.DictReader(handle) if r["policy"] == "agent" and r["split"] == "train"]
+    return [r for r in read_run_episodes(run_dir) if r["policy"] == "agent" and r["split"] == "train"]
 
 
 def summary(rows: list[dict]) -> dict:

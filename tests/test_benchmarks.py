@@ -124,15 +124,20 @@ def test_a_benchmark_refuses_an_out_file_it_could_not_write_before_it_runs(bench
         assert line.startswith(f"error: --out {out}") and message in line, line
 
 
-def test_euler_seam_refuses_a_folder_that_is_no_finished_run(tmp_path):
-    """Regression: a folder without ``metrics/eval_episodes.csv`` (a typo, an unfinished run) was skipped in
-    silence, and the JSON read as if the run had been counted."""
+@pytest.mark.parametrize("command", [["euler_seam.py", "--episodes", "0", "--runs"], ["target_switch.py"],
+                                     ["grasp_falls.py"]])
+def test_a_benchmark_of_run_folders_refuses_a_folder_that_is_no_finished_run(command, tmp_path):
+    """``dqpipe.tables.read_run_episodes``: a folder without ``metrics/eval_episodes.csv`` is one line naming the fix.
+    Regressions: ``euler_seam.py --runs`` skipped it in silence (its JSON read as if the run had been counted), and
+    ``target_switch.py`` died of a FileNotFoundError traceback."""
     (tmp_path / "dq-s1").mkdir()
-    result = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "euler_seam.py"), "--runs", str(tmp_path / "dq-s1"),
-                             "--episodes", "0"], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    script, *options = command
+    result = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), *options, str(tmp_path / "dq-s1")],
+                            capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
     [line] = [line for line in result.stderr.splitlines() if not line.startswith("pybullet build time")]
-    assert line.startswith(f"error: --runs {tmp_path / 'dq-s1'}: no metrics/eval_episodes.csv there"), line
+    assert line.startswith(f"error: {tmp_path / 'dq-s1' / 'metrics' / 'eval_episodes.csv'} not found: pass folders "
+                           "of finished runs"), line
 
 
 def test_grasp_falls_counts_objects_off_the_table_by_whether_the_hand_had_them(tmp_path):
