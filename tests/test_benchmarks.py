@@ -303,10 +303,11 @@ def test_ladder_baselines_run_the_evaluate_stage_s_baselines_on_the_ladder_s_epi
             refused.stderr
 
 
-def test_the_euler_seam_ladder_table_is_the_one_its_json_files_make():
-    """``results/euler-seam-ladder/table.md`` is written by ``ladder_table.py`` from the folder's files, never by
-    hand: the runs, DQ against both Euler measures, then the baselines on the same 50 episodes."""
-    folder = ROOT / "results" / "euler-seam-ladder"
+@pytest.mark.parametrize("folder", ["euler-seam-ladder", "euler-seam-ladder-eq9"])
+def test_the_euler_seam_ladder_table_is_the_one_its_json_files_make(folder):
+    """``results/<folder>/table.md`` is written by ``ladder_table.py`` from the folder's files, never by hand: the
+    runs, DQ against both Euler measures, then the baselines on the same 50 episodes."""
+    folder = ROOT / "results" / folder
     table = subprocess.run(
         [sys.executable, str(ROOT / "benchmarks" / "ladder_table.py"), "--by", "reward", "--baselines",
          str(folder / "baselines.json"), "--compare", "dq:euler_wrapped", "--compare", "dq:euler",
