@@ -69,7 +69,7 @@ def check_output_file(path: Path | None, option: str = "--out") -> None:
     path = Path(path)
     if path.is_dir():
         raise ConfigError(f"{option} {path} is a directory: give a file name")
-    parent = path.parent if str(path.parent) else Path(".")
+    parent = path.parent  # "." for a bare file name
     if not parent.is_dir():
         raise ConfigError(f"{option} {path}: the folder {parent} does not exist: create it or give another path")
     if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):

@@ -132,14 +132,19 @@ def _start_fork_server_deaf_to_ctrl_c() -> None:
     """Start the fork server with SIGINT ignored, which it and the workers it forks inherit until they set their
     own handler: a Ctrl-C while it imports, or while a worker starts, would print their tracebacks. It is told this
     process's pid, to end with it (dqpipe.fork_server_guard)."""
+    with _owner_in_environment(), _sigint_ignored():
+        forkserver.ensure_running()
+
+
+@contextlib.contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """SIGINT ignored inside, in the main thread (only it may change a signal's handler; elsewhere: unchanged)."""
     if threading.current_thread() is not threading.main_thread():
-        with _owner_in_environment():
-            forkserver.ensure_running()  # only the main thread may change a signal's handler
+        yield
         return
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        with _owner_in_environment():
-            forkserver.ensure_running()
+        yield
     finally:
         signal.signal(signal.SIGINT, previous)
 
