@@ -62,8 +62,9 @@ def table(runs: list[dict], by: str = "symmetric_target", baselines: dict | None
     for run, last in sorted(final, key=lambda pair: (str(pair[0][by]), pair[0]["seed"])):
         cells = [str(run[by]), str(run["seed"]), str(last["step"])]
         lines.append("| " + " | ".join(cells + [f"{value(last):.3f}" for _, value in columns]) + " |")
-    for group in sorted({str(run[by]) for run in runs}):
-        chosen = [last for run, last in final if str(run[by]) == group]
+    groups = {group: [last for run, last in final if str(run[by]) == group]
+              for group in sorted({str(run[by]) for run in runs})}
+    for group, chosen in groups.items():
         cells = [f"**{group}, mean of {len(chosen)}**", "", ""]
         for _, value in columns:
             summary = interval([value(last) for last in chosen])
@@ -71,10 +72,9 @@ def table(runs: list[dict], by: str = "symmetric_target", baselines: dict | None
                          else f"{summary['mean']:.3f}")
         lines.append("| " + " | ".join(cells) + " |")
     for a, b in compare:
-        values = {group: [last for run, last in final if str(run[by]) == group] for group in (a, b)}
+        values = {group: groups.get(group, []) for group in (a, b)}
         if min(len(chosen) for chosen in values.values()) < 2:
-            raise ValueError(f"--compare {a}:{b} needs two seeds or more of each ({by} values: "
-                             f"{', '.join(sorted({str(run[by]) for run in runs}))})")
+            raise ValueError(f"--compare {a}:{b} needs two seeds or more of each ({by} values: {', '.join(groups)})")
         cells = [f"*{a} − {b} (Welch p)*", "", ""]
         for _, value in columns:
             left, right = ([value(last) for last in values[group]] for group in (a, b))
