@@ -72,7 +72,11 @@ def write_run(root: Path, *, reward="dq", seed=1, linear=0.2468, angle=0.5791, g
     if held_out:
         ev["held_out"] = section(linear + 0.1, angle + 0.2, 0.0, HELD_OUT, episodes_per_object=4)
         ev["held_out"]["oracle"] = section(0.04, 0.11, 0.5, HELD_OUT, episodes_per_object=4)
-    # The evaluate stage's layout: headline numbers in eval.json, per-object ones beside it.
+    # The evaluate stage's layout: only the top level counts its episodes; headline numbers in eval.json,
+    # per-object ones beside it.
+    for part in (ev["oracle"], *(ev.get("baselines") or {}).values(), *(ev.get("ablation") or {}).values(),
+                 *([ev["held_out"], ev["held_out"]["oracle"]] if held_out else [])):
+        part.pop("episodes")
     per_object = {}
     for split, part in (("train", ev), ("held_out", ev.get("held_out"))):
         if part is not None:
@@ -127,6 +131,8 @@ def test_report_has_valid_figures_and_the_numbers_of_the_files(tmp_path):
     assert "| `061_foam_brick` | 2 | 0.75 | 1.00 |" in text
     assert "| **overall** | 4 | 0.25 | 0.75 |" in text
     assert "| `077_rubiks_cube` | 4 | 0.00 | 0.50 |" in text and "0.347 ± 0.020 (n=4)" in text
+    # The held-out section holds no episode count of its own: its overall row counts its reach rows (was blank).
+    assert f"| **overall** | {4 * len(HELD_OUT)} | 0.00 | 0.50 |" in text
     assert "0.70 ± 0.20" in text and "plotting script" in text
     # Validation: best checkpoint of each stage from summary.json.
     assert "| pretrain | 201 | 200 | -3.00 | 0.200 | 0.400 | 0.00 |" in text
@@ -253,11 +259,18 @@ def test_aggregate_over_two_rewards_and_three_seeds(tmp_path):
     assert dq["grasp_success_rate"]["ci95_high"] - 0.75 == pytest.approx(0.621033, abs=1e-5)
     # The baselines and the camera check aggregate over the same runs.
     assert table["dq"]["blind"]["linear_error_m"]["mean"] == pytest.approx(0.0921)
-    assert table["dq"]["do_nothing"]["linear_error_m"]["n"] == 3
     assert table["euler"]["shuffled_images"]["linear_error_m"]["mean"] == pytest.approx(0.1357)
-    # The oracle is the same in every run: zero spread.
-    assert table["dq"]["oracle"]["linear_error_m"]["mean"] == pytest.approx(0.0123)
-    assert table["dq"]["oracle"]["linear_error_m"]["ci95_high"] == pytest.approx(0.0123)
+    # The baselines and the oracle are the same in every run (they do not learn, on the same episodes): no spread
+    # over runs, so their interval is one run's over its 4 episodes. Regression: it was a zero-width interval
+    # over the 3 runs ("0.304 ± 0.000 (n=3)"), one measurement counted three times.
+    assert table["dq"]["do_nothing"]["linear_error_m"] == {**interval(0.3041, 0.02, 4), "over": "episodes", "runs": 3}
+    oracle = table["dq"]["oracle"]
+    assert oracle["linear_error_m"]["ci95_high"] == pytest.approx(0.0123 + 0.02) and oracle["linear_error_m"]["n"] == 4
+    low, high = wilson_interval(0.75, 4)
+    assert oracle["grasp_success_rate"] == {"mean": 0.75, "ci95_low": low, "ci95_high": high, "n": 4,
+                                            "interval": "wilson", "over": "episodes", "runs": 3}
+    assert fmt_interval(table["dq"]["do_nothing"]["linear_error_m"]) == "0.304 ± 0.020 (4 episodes; the same in all 3 runs)"
+    assert fmt_interval(oracle["grasp_success_rate"], 2) == f"0.75 [{low:.2f}, {high:.2f}] (4 episodes; the same in all 3 runs)"
     held = aggregate_table_iii(runs, "held_out")
     assert held["dq"]["agent"]["linear_error_m"]["mean"] == pytest.approx(0.3)
 
@@ -272,6 +285,7 @@ def test_aggregate_cli_writes_report_json_and_figures(tmp_path, capsys):
     text = (out / "report.md").read_text()
     assert "| linear error (m) | DQ | 0.11 | 0.200 ± 0.248 (n=3) |" in text
     assert "| linear error (m) | Euler | 0.71 | 0.750 ± 0.448 (n=3) |" in text
+    assert "| 0.304 ± 0.020 (4 episodes; the same in all 3 runs) |" in text and "± 0.000" not in text
     assert set(group["figures"]) == {"table_iii", "grasp_success", "training_reward"}
     for name in group["figures"].values():
         assert_png(out / "figures" / name)
@@ -310,7 +324,7 @@ def _add_equivalent_angle(run_dir: Path, value: float) -> None:
 def test_the_equivalent_angle_is_reported_where_every_run_measured_it(tmp_path):
     dirs = write_six_runs(tmp_path / "runs")
     out = tmp_path / "aggregate"
-    row = "| angle error, nearest equivalent grasp (rad) | DQ | — | 0.400 ± 0.000 (n=3) |"
+    row = "| angle error, nearest equivalent grasp (rad) | DQ | — | 0.400 ± 0.050 (4 episodes; the same in all 3 runs) |"
     for d in dirs[1:]:
         _add_equivalent_angle(d, 0.4)
     # One run (dq seed 1) evaluated before it was measured: no row (never a mean over some of the seeds).
@@ -495,6 +509,47 @@ def test_verdict_is_written_from_the_numbers(tmp_path):
         "no difference is significant at the 5 % level (Welch, n = 3 and 3).")
 
 
+def _with_linear(run, value):
+    return dataclasses.replace(run, eval={**run.eval, "reach": {
+        **run.eval["reach"], "linear_error_m": {**run.eval["reach"]["linear_error_m"], "mean": value}}})
+
+
+def test_a_run_with_a_nan_figure_gives_no_verdict_on_it(tmp_path):
+    """Regression: a NaN mean (a split without episodes) compared False with everything, so the verdict read
+    "linear error nan against 0.750 m (Euler better by nan m, beyond the spread over seeds)"."""
+    from dqpipe.report import compare_rewards, verdict_markdown
+
+    runs = [load_run(d) for d in write_six_runs(tmp_path / "runs")]
+    nan_one = [_with_linear(r, math.nan) if r.name == "dq-1" else r for r in runs]
+    linear = compare_rewards(nan_one)["linear_error_m"]
+    assert linear["dq"] == [0.2, 0.3] and linear["dq_mean"] == pytest.approx(0.25)
+    assert linear["beyond_seed_spread"] and math.isfinite(linear["welch_p"])
+    nan_all = [_with_linear(r, math.nan) if r.reward == "dq" else r for r in runs]
+    assert "linear_error_m" not in compare_rewards(nan_all)
+    assert "nan" not in verdict_markdown("eq9", compare_rewards(nan_all))
+
+
+def test_the_verdict_names_the_side_with_one_run():
+    from dqpipe.report import verdict_markdown
+
+    def comparison(dq, euler):
+        return {"linear_error_m": {"dq": dq, "euler": euler, "dq_mean": float(np.mean(dq)), "euler_mean": float(np.mean(euler)),
+                                   "difference": float(np.mean(dq) - np.mean(euler)), "wins": True,
+                                   "beyond_seed_spread": None, "welch_p": math.nan}}
+    one_dq = verdict_markdown("progress", comparison([0.01], [0.1, 0.2, 0.3]))
+    assert "(DQ better by 0.190 m, one DQ run)" in one_dq and one_dq.endswith(
+        "with one DQ run: no spread over seeds to judge it against.")
+    assert "one run on a side" in verdict_markdown("progress", comparison([0.01], [0.1]))
+
+
+@pytest.mark.parametrize("p, text", [(0.3, "0.3"), (0.16, "0.16"), (0.072, "0.072"), (0.0496, "0.0496"),
+                                     (0.0504, "0.0504"), (0.0449, "0.045"), (3.1e-9, "3.1e-09")])
+def test_a_p_value_is_never_rounded_across_the_level_the_verdict_uses(p, text):
+    from dqpipe.report.aggregate import p_text
+
+    assert p_text(p) == text
+
+
 def test_a_wrapped_euler_baseline_gets_its_own_rows_and_verdict_beside_the_paper_s(tmp_path):
     """reward: euler_wrapped (the Euler baseline without the seam at roll π) is a third reward: its runs get rows
     of their own in Table III, with no paper figure, and a verdict of their own; the paper's DQ-vs-Euler verdict
@@ -517,6 +572,11 @@ def test_run_table_has_one_row_per_run_from_its_metrics(tmp_path):
     from dqpipe.report import RUN_TABLE_COLUMNS
 
     dirs = write_six_runs(tmp_path / "runs")[:2]
+    # Pre-training's best checkpoint is chosen by pose success first: its error need not be the lowest of the rounds.
+    summary_file = dirs[0] / "metrics" / "pretrain" / "summary.json"
+    summary = json.loads(summary_file.read_text())
+    summary["best"]["linear_error_m"] = 0.2345
+    summary_file.write_text(json.dumps(summary))
     out = tmp_path / "table.csv"
     assert main(["table", "--runs", *map(str, dirs), "--out", str(out)]) == 0
     import csv as _csv
@@ -534,6 +594,10 @@ def test_run_table_has_one_row_per_run_from_its_metrics(tmp_path):
     assert rows[0]["encoder_pool"] == "flatten"  # the default before the param existed
     assert rows[0]["warmup_yaw_offset_rad"] == ""  # random warm-up: no demonstrations to turn
     assert float(rows[0]["wall_time_s"]) == 2 * 100.0 + 12.5  # both stages' every session, and evaluation
+    assert rows[0]["wall_time_s"] == "212.5"  # to the tenth it was rounded to, not "212.5000"
+    # Regression: the column was the lowest validation error of any round (0.2000 here), not the checkpoint's.
+    assert rows[0]["pretrain_best_validation_linear_error_m"] == "0.2345"
+    assert rows[0]["pretrain_final_validation_linear_error_m"] == "0.2000"
     assert main(["table", "--runs", str(tmp_path / "nope"), "--out", str(out)]) == 2  # one line, no traceback
 
 

@@ -11,9 +11,11 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from dqpipe.config import REWARD_COLOURS, REWARD_LABELS
-from dqpipe.report.inputs import ERROR_METRICS, METRIC_RANGES, POLICY_LABELS, TRAINING_STAGES, TrainingCurve
+from dqpipe.report.inputs import (
+    ERROR_METRICS, METRIC_RANGES, POLICY_LABELS, TRAINING_STAGES, TrainingCurve, episode_count,
+)
 from dqpipe.report.paper import PAPER_GRASP_SUCCESS, PAPER_TABLE_III
-from dqpipe.report.statistics import band_over_seeds, seed_interval, smoothed_curve, wilson_interval
+from dqpipe.report.statistics import band_over_seeds, runs_interval, smoothed_curve, wilson_entry, wilson_interval
 
 FIGURES = {
     "training_reward": "training_reward.png",
@@ -123,15 +125,6 @@ def plot_table_iii(rows: Mapping[str, Mapping], path: Path) -> None:
     _save(fig, path)
 
 
-def episode_count(part: Mapping) -> int:
-    """The episodes a summary of ``eval.json`` stands on: its ``episodes`` (the top level, each object), else its
-    reach error's ``n`` (the held-out and oracle sections, which hold no count of their own); 0 if neither.
-    Regression: those sections' Wilson intervals were taken over 0 episodes, so their bars had no error bar."""
-    if "episodes" in part:
-        return int(part["episodes"])
-    return int(part.get("reach", {}).get("linear_error_m", {}).get("n", 0))
-
-
 def plot_grasp_success(metrics: Mapping, path: Path, *, confidence: float = 0.95) -> None:
     """Fig. 4: grasp success per object and overall, agent vs oracle; held-out objects in a second panel.
 
@@ -199,8 +192,9 @@ def plot_grasp_per_object_over_seeds(runs_by_reward: Mapping[str, Sequence], pat
     objects and (where evaluated) held-out objects in a second panel.
 
     ``runs_by_reward``: ``{reward: [RunMetrics, ...]}``. A bar is the mean over the reward's runs of each
-    run's rate; its error bar the 95 % t-interval over runs (clipped to [0, 1]), or with one run the Wilson
-    interval over its episodes. The oracle does not learn: its bar is the mean over every run.
+    run's rate; its error bar the 95 % t-interval over runs (clipped to [0, 1]), or with one run, or where every
+    run measured the same rate, the Wilson interval over one run's episodes (:func:`runs_interval`). The oracle
+    does not learn: its bar is the mean over every run.
     """
     splits = [("trained objects", "train")]
     if any(r.eval.get("held_out") for runs in runs_by_reward.values() for r in runs):
@@ -218,13 +212,9 @@ def plot_grasp_per_object_over_seeds(runs_by_reward: Mapping[str, Sequence], pat
         if not found:
             return math.nan, (0.0, 0.0)
         rates = [r for r, _ in found]
-        if len(rates) == 1:
-            low, high = wilson_interval(rates[0], found[0][1])
-        else:
-            entry = seed_interval(rates)
-            low, high = entry["ci95_low"], entry["ci95_high"]
-        mean = float(np.mean(rates))
-        return mean, error_bar_lengths(mean, low, high, "success_rate")
+        over_episodes = wilson_entry(rates[0], found[0][1])
+        entry = over_episodes if len(rates) == 1 else runs_interval(rates, over_episodes)
+        return entry["mean"], error_bar_lengths(entry["mean"], entry["ci95_low"], entry["ci95_high"], "success_rate")
 
     rewards = sorted(runs_by_reward)
     labels_per_split = []

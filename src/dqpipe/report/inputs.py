@@ -42,6 +42,15 @@ def policy_sections(section: Mapping | None) -> dict[str, Mapping]:
     found = {"agent": section, "oracle": section.get("oracle"),
              **(section.get("baselines") or {}), **(section.get("ablation") or {})}
     return {name: found[name] for name in POLICY_LABELS if found.get(name)}
+def episode_count(part: Mapping) -> int:
+    """The episodes a summary of ``eval.json`` stands on: its ``episodes`` (the top level, each object), else its
+    reach error's ``n`` (the held-out and oracle sections, which hold no count of their own); 0 if neither.
+    Regression: those sections' Wilson intervals were taken over 0 episodes, so their bars had no error bar."""
+    if "episodes" in part:
+        return int(part["episodes"])
+    return int(part.get("reach", {}).get("linear_error_m", {}).get("n", 0))
+
+
 ERROR_METRICS = (("linear_error_m", "linear error (m)"), ("angle_error_rad", "angle error (rad)"))
 OPTIONAL_ERROR_METRICS = (("angle_error_equivalent_rad", "angle error, nearest equivalent grasp (rad)"),)
 """Not the paper's: the angle to the nearest grasp the object's symmetry makes equivalent (dqpipe.evaluate),

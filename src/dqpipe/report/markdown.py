@@ -11,7 +11,9 @@ import yaml
 from dqpipe import compute_record
 from dqpipe.config import REWARD_LABELS
 from dqpipe.report.figures import FIGURES
-from dqpipe.report.inputs import POLICY_LABELS, TRAINING_STAGES, policy_sections, reported_error_metrics
+from dqpipe.report.inputs import (
+    POLICY_LABELS, TRAINING_STAGES, episode_count, policy_sections, reported_error_metrics,
+)
 from dqpipe.report.paper import PAPER_GRASP_SOURCE, PAPER_GRASP_SUCCESS, PAPER_TABLE_III
 
 DEFAULT_PARAMS_SECTIONS = ("seed", "reward", "reward_form", "objects", "env", "reward_params", "sac", "pretrain", "finetune", "evaluate")
@@ -25,13 +27,20 @@ def _fmt(value: float, digits: int = 3) -> str:
 
 
 def fmt_interval(entry: Mapping | None, digits: int = 3) -> str:
-    """``mean ± half-width (n=…)`` of an eval.json / seed_interval entry."""
+    """``mean ± half-width (n=…)`` of an eval.json / seed_interval entry; ``mean [low, high] (…)`` of a Wilson
+    interval (asymmetric); and for an entry over one run's episodes that every run measured alike
+    (:func:`dqpipe.report.statistics.runs_interval`), the episodes and runs it stands on."""
     if not entry:
         return "n/a"
     if entry["n"] < 2:  # one value has no interval; "± 0" would claim a certainty it doesn't have
         return f"{_fmt(entry['mean'], digits)} (n={entry['n']}, no interval)"
-    half = (entry["ci95_high"] - entry["ci95_low"]) / 2
-    return f"{_fmt(entry['mean'], digits)} ± {_fmt(half, digits)} (n={entry['n']})"
+    if entry.get("interval") == "wilson":
+        value = f"{_fmt(entry['mean'], digits)} [{_fmt(entry['ci95_low'], digits)}, {_fmt(entry['ci95_high'], digits)}]"
+    else:
+        value = f"{_fmt(entry['mean'], digits)} ± {_fmt((entry['ci95_high'] - entry['ci95_low']) / 2, digits)}"
+    if entry.get("over") == "episodes":
+        return f"{value} ({entry['n']} episodes; the same in all {entry['runs']} runs)"
+    return f"{value} (n={entry['n']})"
 
 
 def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
@@ -75,7 +84,7 @@ def grasp_markdown(section: Mapping) -> str:
         o = oracle.get("per_object", {}).get(object_id, {})
         rows.append([f"`{object_id}`", str(part.get("episodes", "")), _fmt(part.get("grasp", {}).get("success_rate", math.nan), 2),
                      _fmt(o.get("grasp", {}).get("success_rate", math.nan), 2)])
-    rows.append(["**overall**", str(section.get("episodes", "")), _fmt(section.get("grasp", {}).get("success_rate", math.nan), 2),
+    rows.append(["**overall**", str(episode_count(section) or ""), _fmt(section.get("grasp", {}).get("success_rate", math.nan), 2),
                  _fmt(oracle.get("grasp", {}).get("success_rate", math.nan), 2)])
     return _table(["object", "episodes", "agent", "oracle"], rows)
 

@@ -12,7 +12,8 @@ from scipy import stats
 from dqpipe.errors import DqpipeError
 from dqpipe.stats import interval
 from dqpipe.report.inputs import (
-    POLICY_LABELS, RunMetrics, TRAINING_STAGES, TrainingCurve, policy_sections, reported_error_metrics,
+    POLICY_LABELS, RunMetrics, TRAINING_STAGES, TrainingCurve, episode_count, policy_sections,
+    reported_error_metrics,
 )
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -54,6 +55,27 @@ def wilson_interval(rate: float, n: int, confidence: float = 0.95) -> tuple[floa
     return (min(rate, max(0.0, centre - half)), max(rate, min(1.0, centre + half)))
 
 
+def wilson_entry(rate: float, n: int, confidence: float = 0.95) -> dict:
+    """A rate measured on ``n`` episodes as an interval entry (``mean``, ``ci95_low``/``ci95_high``: Wilson's, ``n``
+    episodes, ``interval: wilson``), the shape of :func:`dqpipe.stats.interval`'s entries."""
+    low, high = wilson_interval(rate, n, confidence)
+    return {"mean": float(rate), "ci95_low": low, "ci95_high": high, "n": int(n), "interval": "wilson"}
+
+
+def runs_interval(values: Sequence[float], over_episodes: Mapping | None) -> dict:
+    """The mean over runs of one figure (a value per run) with its 95 % t-interval over runs; but where two or more
+    runs measured exactly the same value, ``over_episodes`` (one run's interval over its episodes: an eval.json
+    entry, or :func:`wilson_entry` for a rate) marked ``over: episodes`` with the number of ``runs``.
+
+    Why: the baselines and the oracle do not learn and every run evaluates them on the same episodes, so their
+    figures are one measurement copied into each run; an interval over runs would be zero wide ("0.293 ± 0.000
+    (n=3)"), a certainty that 50 episodes do not give (as an agent at 0.00 grasp success on every seed)."""
+    entry = seed_interval(values)
+    if entry["n"] >= 2 and np.ptp(np.asarray(values, dtype=float)) == 0 and over_episodes:
+        return {**over_episodes, "over": "episodes", "runs": entry["n"]}
+    return entry
+
+
 def band_over_seeds(curves: Sequence[tuple[np.ndarray, np.ndarray]], points: int = 200) -> dict[str, np.ndarray]:
     """Mean, std, min and max over several (steps, smoothed returns) curves on their common step range."""
     lo = max(float(s[0]) for s, _ in curves)
@@ -71,8 +93,9 @@ def aggregate_table_iii(runs: Sequence[RunMetrics], split: str = "train") -> dic
     """Per reward and policy: each run's mean error, then the mean and t-interval over runs (seeds).
 
     ``split`` is ``train`` (eval.json's top level) or ``held_out``. Also aggregates the grasp success rate.
-    Returns ``{reward: {"runs": n, policy: {metric: seed_interval}}}`` for each policy of
-    :data:`~dqpipe.report.inputs.POLICY_LABELS` the runs hold (agent, camera check, baselines, oracle).
+    Returns ``{reward: {"runs": n, policy: {metric: runs_interval}}}`` for each policy of
+    :data:`~dqpipe.report.inputs.POLICY_LABELS` the runs hold (agent, camera check, baselines, oracle): a figure
+    every run measured alike (the baselines, the oracle) gets its interval over one run's episodes.
     """
     table: dict = {}
     for reward in sorted({r.reward for r in runs}):
@@ -84,11 +107,13 @@ def aggregate_table_iii(runs: Sequence[RunMetrics], split: str = "train") -> dic
             found = [s[policy] for s in sections if policy in s]
             if not found:
                 continue
-            row[policy] = {m: seed_interval([f["reach"][m]["mean"] for f in found])
+            row[policy] = {m: runs_interval([f["reach"][m]["mean"] for f in found], found[0]["reach"][m])
                            for m, _ in reported_error_metrics(f["reach"] for f in found)}
-            grasps = [f["grasp"]["success_rate"] for f in found if "grasp" in f]
-            if grasps:
-                row[policy]["grasp_success_rate"] = seed_interval(grasps)
+            grasped = [f for f in found if "grasp" in f]
+            if grasped:
+                row[policy]["grasp_success_rate"] = runs_interval(
+                    [f["grasp"]["success_rate"] for f in grasped],
+                    wilson_entry(grasped[0]["grasp"]["success_rate"], episode_count(grasped[0])))
         if row["runs"]:
             table[reward] = row
     return table
@@ -140,7 +165,10 @@ def compare_rewards(runs: Sequence[RunMetrics], split: str = "train", better: st
     """
     out: dict = {}
     for measure, _, _, direction in AGENT_MEASURES:
-        values = {reward: [v for r in runs if r.reward == reward for v in [agent_value(r, measure, split)] if v is not None]
+        # A run without the figure, or with a NaN one (no episodes in the split), is left out: NaN compares False
+        # with everything, so it read as "beyond the spread over seeds" and gave a verdict on no number.
+        values = {reward: [v for r in runs if r.reward == reward for v in [agent_value(r, measure, split)]
+                           if v is not None and math.isfinite(v)]
                   for reward in (better, other)}
         a, b = values[better], values[other]
         if not a or not b:
