@@ -197,18 +197,18 @@ def test_episode_independence_compares_episodes_in_order_with_each_alone(scene_a
 
 
 def test_evaluation_workers_prints_json_with_both_worker_counts_on_the_same_rows(scene_assets):
-    """An untrained agent on one episode per list, with one worker and with two: the JSON alone on stdout (the
+    """An untrained agent on two episodes per list (the fewest the camera check takes), with one worker and with two: the JSON alone on stdout (the
     stage's progress lines go elsewhere), the same rows in both."""
     objects = ",".join(scene_assets.object_ids)
     result = subprocess.run(
         [sys.executable, str(ROOT / "benchmarks" / "evaluation_workers.py"), "--rounds", "1",
          "--scene-dir", str(scene_assets.scene_dir), "--objects-manifest", str(scene_assets.objects_manifest),
          "--set", f"objects.pretrain={scene_assets.object_ids[0]}", f"objects.train=[{objects}]", "objects.held_out=[]",
-         "scene.camera_resolution=32", "env.max_steps=4", "evaluate.episodes=1", "evaluate.blind_episodes=2"],
+         "scene.camera_resolution=32", "env.max_steps=4", "evaluate.episodes=2", "evaluate.blind_episodes=2"],
         capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert result.returncode == 0, result.stderr[-2000:]
     report = json.loads(result.stdout)
-    assert report["rows"] == 5 and report["workers"] == {"one": 1, "several": 2} and report["rows_identical"] is True
+    assert report["rows"] == 10 and report["workers"] == {"one": 1, "several": 2} and report["rows_identical"] is True
     assert all(len(seconds) == 1 and seconds[0] > 0 for seconds in report["seconds"].values())
 
 

@@ -86,6 +86,26 @@ def test_resolution_is_a_parameter(light_ur5e):
         world.close()
 
 
+def test_the_scene_params_field_of_view_reaches_every_camera(light_ur5e):
+    """Regression: ``scene.camera_fov_deg`` was validated and tracked by DVC but never read: every camera had
+    the default 42 degrees whatever the param said."""
+    import dataclasses
+
+    from dqpipe.config import load_params
+
+    scene = load_params(Path(__file__).resolve().parents[1] / "params.yaml").scene
+    world = World(**SCENE)
+    try:
+        robot = world.load_robot(light_ur5e)
+        wide = CameraRig.from_scene(world, dataclasses.replace(scene, camera_fov_deg=80.0), robot,
+                                    world.link_index(robot, "tool0"))
+        default = CameraRig.from_scene(world, scene, robot, world.link_index(robot, "tool0"))
+        assert (wide.fov_deg, default.fov_deg) == (80.0, scene.camera_fov_deg)
+        assert wide.projection_matrix != default.projection_matrix
+    finally:
+        world.close()
+
+
 def test_depth_is_metric_along_the_optical_axis(scene):
     world, _, _ = scene
     # A camera 0.5 m straight above the bare table: depth is 0.5 m at the centre pixel.

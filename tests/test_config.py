@@ -59,6 +59,13 @@ def test_pretrain_objects_are_one_id_or_a_list():
         ("evaluate.grasp.min_fingers", 4, r"evaluate.grasp.min_fingers=4 must be 1, 2 or 3 \(the hand has three fingers\)"),
         ("evaluate.grasp.lift_m", 0, r"evaluate.grasp.lift_m=0 must be > 0"),
         ("evaluate.grasp", {"min_fingers": 2}, r"missing parameter evaluate.grasp.close_seconds"),
+        # Regression: each was accepted. .inf passed every "> 0" check (a reward weight of inf paid NaN); a field
+        # of view of 200 degrees was never read; one evaluation episode made the camera check feed it its own images.
+        ("sac.learning_rate", float("inf"), r"sac.learning_rate must be a finite number, got inf"),
+        ("reward_params.lambda_r", "1e400", r"reward_params.lambda_r must be a finite number, got '1e400'"),
+        ("env.max_step_m", float("nan"), r"env.max_step_m must be a finite number, got nan"),
+        ("scene.camera_fov_deg", 200.0, r"scene.camera_fov_deg=200.0 must be > 0 and < 180"),
+        ("evaluate.episodes", 1, r"evaluate.episodes=1 must be >= 2 \(the camera check"),
     ],
 )
 def test_bad_values_are_refused_with_the_fix(path, value, message):

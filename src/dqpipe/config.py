@@ -9,6 +9,7 @@ Units: metres, radians, kilograms, seconds.
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 import types
 import typing
@@ -46,6 +47,15 @@ def _fraction(value: float) -> str | None:
 def _at_least_two(value: int) -> str | None:
     # The replay ring keeps a transition's next observation in the following slot (dqpipe.learn.buffer).
     return None if value >= 2 else "must be >= 2 (the replay ring needs a slot for the next observation)"
+
+
+def _field_of_view(value: float) -> str | None:
+    return None if 0 < value < 180 else "must be > 0 and < 180 (degrees: a pinhole camera's field of view)"
+
+
+def _episodes_for_the_camera_check(value: int) -> str | None:
+    # The camera check feeds episode i the images episode i + 1 showed (dqpipe.evaluate): one episode would be fed its own.
+    return None if value >= 2 else "must be >= 2 (the camera check feeds each episode another episode's images)"
 
 
 def _check(validator):
@@ -99,7 +109,8 @@ class SceneParams:
     spawn_half_extent_m: tuple[float, float] = dataclasses.field(metadata=_check(_non_negative))
     light_meshes: bool
     camera_resolution: int = dataclasses.field(metadata=_check(_positive))
-    camera_fov_deg: float = dataclasses.field(metadata=_check(_positive))
+    camera_fov_deg: float = dataclasses.field(metadata=_check(_field_of_view))
+    """The square images' field of view, degrees (every camera; ``dqpipe.sim.cameras``)."""
     depth_near_m: float = dataclasses.field(default=0.05, metadata=_check(_positive))
     depth_far_m: float = dataclasses.field(default=2.0, metadata=_check(_positive))
 
@@ -259,7 +270,7 @@ GRASP_BEFORE_PARAMS = GraspParams(close_seconds=2.5, lift_m=0.10, carry_speed_m_
 
 @dataclasses.dataclass(frozen=True)
 class EvaluateParams:
-    episodes: int = dataclasses.field(metadata=_check(_positive))
+    episodes: int = dataclasses.field(metadata=_check(_episodes_for_the_camera_check))
     episode_seed: int = dataclasses.field(metadata=_check(_non_negative))
     success_thresholds_m: tuple[float, ...] = dataclasses.field(metadata=_check(_positive))
     success_threshold_rad: float = dataclasses.field(metadata=_check(_positive))
@@ -342,12 +353,16 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
             raise ConfigError(f"{where} must be an integer, got {value!r}")
         return value
     if tp is float:
-        if (number := exponent_float(value)) is not None:
-            # Unambiguous: the float YAML 1.2 and DVC read there, not text (PyYAML's YAML 1.1 wants 3.0e-4).
-            return number
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where} must be a number, got {value!r}")
-        return float(value)
+        if (number := exponent_float(value)) is None:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ConfigError(f"{where} must be a number, got {value!r}")
+            # (else an exponent float: unambiguous, the float YAML 1.2 and DVC read there, not text; PyYAML's
+            # YAML 1.1 wants 3.0e-4)
+            number = float(value)
+        if not math.isfinite(number):
+            # .inf passed every "> 0" check, and a reward weight of inf pays NaN.
+            raise ConfigError(f"{where} must be a finite number, got {value!r}")
+        return number
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{where} must be a string, got {value!r}")

@@ -158,8 +158,10 @@ class CameraRig:
 
     @classmethod
     def from_scene(cls, world: World, scene, robot_id: int, wrist_link: int, **kwargs) -> "CameraRig":
-        """Build from :class:`dqpipe.config.SceneParams` (resolution, depth range); ``kwargs`` as the constructor."""
+        """Build from :class:`dqpipe.config.SceneParams` (resolution, field of view, depth range); ``kwargs`` as the
+        constructor."""
         kwargs.setdefault("resolution", scene.camera_resolution)
+        kwargs.setdefault("fov_deg", scene.camera_fov_deg)
         kwargs.setdefault("depth_near_m", scene.depth_near_m)
         kwargs.setdefault("depth_far_m", scene.depth_far_m)
         return cls(world, robot_id, wrist_link, **kwargs)
