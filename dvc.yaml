@@ -14,7 +14,10 @@ stages:
       - src/dqpipe/assets/ycb_objects.csv
     params:
       - assets
-      - objects
+      # The objects it fetches: objects.pretrain is always among objects.train (config.py), so a change of it alone
+      # re-runs nothing here.
+      - objects.train
+      - objects.held_out
     outs:
       - data/ycb/raw
       - data/robotiq/raw
@@ -35,7 +38,8 @@ stages:
       - src/dqpipe/physics.py
       - data/ycb/raw
     params:
-      - objects
+      - objects.train
+      - objects.held_out
       - convert
     outs:
       - data/ycb/objects
@@ -134,6 +138,7 @@ stages:
           cache: false
           persist: true
           x: step
+          y: linear_error_m
   finetune:
     cmd: python stages/finetune.py --scene-dir data/scene --objects-manifest data/ycb/objects.json --pretrain-dir models/pretrain --run-dir models/finetune --metrics-dir metrics/finetune
     deps:
@@ -194,6 +199,7 @@ stages:
           cache: false
           persist: true
           x: step
+          y: linear_error_m
   evaluate:
     cmd: python stages/evaluate.py --scene-dir data/scene --objects-manifest data/ycb/objects.json --model models/finetune/best_model.zip --metrics-dir metrics
     deps:
@@ -239,15 +245,20 @@ stages:
       - reward_params
       - sac.device
       - evaluate
+    # persist: DVC deletes a stage's other outputs before it runs, and these are in no cache to restore, so a run
+    # refused at once (a bad param) lost the last evaluation; the stage replaces each file whole when it ends.
     outs:
       - metrics/eval_per_object.json:
           cache: false
+          persist: true
+      # Not a plot: its rows are five policies on two object sets, which no single x/y line can show.
+      - metrics/eval_episodes.csv:
+          cache: false
+          persist: true
     metrics:
       - metrics/eval.json:
           cache: false
-    plots:
-      - metrics/eval_episodes.csv:
-          cache: false
+          persist: true
   report:
     cmd: python stages/report.py --metrics-dir metrics --out-dir reports --lock dvc.lock
     deps:
@@ -295,3 +306,18 @@ stages:
     outs:
       - reports:
           cache: false
+          persist: true  # replaced whole by the stage (dqpipe.io.atomic_dir); kept when a run is refused
+
+# Beside each validation.csv's linear error (its stage's plot above): the other validation series, pre-training
+# and fine-tuning in one plot each (x: the stage's env step).
+plots:
+  - validation angle error (rad):
+      x: step
+      y:
+        metrics/pretrain/validation.csv: angle_error_rad
+        metrics/finetune/validation.csv: angle_error_rad
+  - validation mean return:
+      x: step
+      y:
+        metrics/pretrain/validation.csv: mean_return
+        metrics/finetune/validation.csv: mean_return

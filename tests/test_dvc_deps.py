@@ -205,3 +205,33 @@ def test_the_params_check_sees_a_read_through_self(tmp_path):
     source = tmp_path / "module.py"
     source.write_text("def f(self, params):\n    return self.params.reward_form, params.sac.gamma, other.seed\n")
     assert params_read(source) == {"reward_form", "sac"}
+
+
+def test_no_stage_output_that_no_cache_can_restore_is_deleted_before_its_stage_runs():
+    """DVC deletes a stage's outputs before its command runs, unless ``persist``; one with ``cache: false`` is in no
+    cache that ``dvc checkout`` could restore. Regression: ``evaluate.episodes: 0`` then ``dvc repro`` printed one
+    line, and metrics/eval.json, eval_episodes.csv and eval_per_object.json were gone for good. Each stage replaces
+    its files whole when it ends (dqpipe.io), so keeping them until then is safe."""
+    stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
+    lost = [f"{name}: {path}" for name, stage in stages.items() for section in ("outs", "metrics", "plots")
+            for entry in stage.get(section, []) if isinstance(entry, dict)
+            for path, flags in entry.items() if flags.get("cache") is False and not flags.get("persist")]
+    assert not lost, "uncached outputs DVC would delete before the stage runs:\n" + "\n".join(lost)
+
+
+def test_every_plot_names_columns_its_file_has():
+    """Regression: validation.csv's plots named no y, so DVC drew its last column (success_pose, mostly 0), and
+    eval_episodes.csv was drawn as one line through five policies' rows. Each plot names its x and y, and they are
+    columns the pipeline's output check (dqpipe.outputs.CSV_COLUMNS) requires of the file."""
+    from dqpipe.outputs import CSV_COLUMNS
+
+    spec = yaml.safe_load((ROOT / "dvc.yaml").read_text())
+    plots = [(path, flags["x"], flags.get("y")) for stage in spec["stages"].values() for entry in stage.get("plots", [])
+             for path, flags in entry.items()]
+    for definition in spec.get("plots", []):
+        [(_, flags)] = definition.items()
+        plots += [(path, flags["x"], column) for path, column in flags["y"].items()]
+    assert plots
+    for path, x, y in plots:
+        assert y is not None, f"{path}: no y"
+        assert {x, y} <= set(CSV_COLUMNS[path]), f"{path}: {x}, {y} not in {CSV_COLUMNS[path]}"

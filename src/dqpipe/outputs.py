@@ -71,6 +71,8 @@ JSON_KEYS = {
 CSV_COLUMNS = {
     "metrics/pretrain/episodes.csv": ["step", "return", "linear_error_m", "angle_error_rad"],
     "metrics/finetune/episodes.csv": ["step", "return", "linear_error_m", "angle_error_rad"],
+    "metrics/pretrain/validation.csv": ["step", "mean_return", "linear_error_m", "angle_error_rad"],
+    "metrics/finetune/validation.csv": ["step", "mean_return", "linear_error_m", "angle_error_rad"],
     "metrics/eval_episodes.csv": ["policy", "split", "episode_seed", "object_id", "linear_error_m", "angle_error_rad",
                                   "angle_error_equivalent_rad", "target_switch_margin_rad", "tcp_x_m", "tcp_qw",
                                   "target_x_m", "target_qw", "grasp_success"],
