@@ -42,6 +42,8 @@ convert:
   drop_seconds: 1.5                  # length of the settling drop test
   drop_height_m: 0.02
   render_texture_px: 1024            # render texture's longer side at most (the scans' are 4096); 0: the scan's own
+  coacd_threshold: 0.08              # decomposition: coacd only: concavity tolerance (relative to the object's size)
+  coacd_max_hulls: 32                # decomposition: coacd only: most convex hulls per object
 
 scene:
   table_size_m: [1.2, 1.0, 0.05]

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
+import sys
 import tarfile
 from pathlib import Path
 
@@ -132,7 +134,10 @@ def test_collision_obj_holds_the_hulls(converted):
 
 
 def test_object_at_resting_pose_stays_put(converted):
-    root, manifest = converted
+    assert_each_object_stays_at_its_resting_pose(*converted)
+
+
+def assert_each_object_stays_at_its_resting_pose(root: Path, manifest: dict) -> None:
     cid = _client()
     try:
         plane = p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid), physicsClientId=cid)
@@ -168,6 +173,29 @@ def test_remove_yaw_keeps_tilt_and_drops_twist():
     assert out[2] == pytest.approx(0.0, abs=1e-12)
     z_axis = lambda quat: np.array(p.getMatrixFromQuaternion(quat)).reshape(3, 3)[2]
     assert np.allclose(z_axis(out), z_axis(q), atol=1e-9)  # same tilt: the object's up is unchanged
+
+
+@pytest.mark.slow
+def test_coacd_decomposes_an_object_into_hulls_that_rest_on_the_table(tmp_path, extract):
+    """``convert.decomposition: coacd``, with its params, end to end on the foam brick (about 20 s): hulls within
+    ``coacd_max_hulls``, and the object rests where the drop test put it."""
+    pytest.importorskip("coacd")
+    extract("061_foam_brick", tmp_path / "raw")
+    params = dataclasses.replace(PARAMS, decomposition="coacd", coacd_threshold=0.1, coacd_max_hulls=4)
+    manifest = convert_all(tmp_path / "raw", tmp_path / "objects", ("061_foam_brick",), params)
+    entry = manifest["objects"]["061_foam_brick"]
+    hulls = read_obj_groups(tmp_path / entry["paths"]["collision"])
+    assert entry["decomposition"] == "coacd" and 1 <= len(hulls) <= 4
+    assert_each_object_stays_at_its_resting_pose(tmp_path, manifest)
+
+
+def test_coacd_without_its_package_is_one_line_naming_the_install(tmp_path, extract, monkeypatch):
+    """Regression: a ModuleNotFoundError traceback (coacd is an optional extra, not installed by default)."""
+    monkeypatch.setitem(sys.modules, "coacd", None)  # import coacd then raises ImportError
+    extract("061_foam_brick", tmp_path / "raw")
+    with pytest.raises(AssetError, match=r'pip install -c requirements.lock -e "\.\[coacd\]"') as info:
+        convert_all(tmp_path / "raw", tmp_path / "objects", ("061_foam_brick",), dataclasses.replace(PARAMS, decomposition="coacd"))
+    assert "\n" not in str(info.value) and not (tmp_path / "objects" / "061_foam_brick").exists()
 
 
 def test_missing_raw_scan_names_the_fetch_stage(tmp_path):

@@ -96,6 +96,10 @@ class ConvertParams:
     drop_height_m: float = dataclasses.field(default=0.02, metadata=_check(_non_negative))
     render_texture_px: int = dataclasses.field(default=0, metadata=_check(_non_negative))
     """The render texture's longer side at most, pixels (the scan's downsampled); 0 keeps the scan's own."""
+    coacd_threshold: float = dataclasses.field(default=0.08, metadata=_check(_fraction))
+    """``decomposition: coacd`` only: CoACD's concavity tolerance, relative to the object's size."""
+    coacd_max_hulls: int = dataclasses.field(default=32, metadata=_check(_positive))
+    """``decomposition: coacd`` only: the most convex hulls per object."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -193,7 +193,11 @@ def decompose_vhacd(solid: trimesh.Trimesh, resolution: int, workdir: Path) -> l
 
 def decompose_coacd(solid: trimesh.Trimesh, threshold: float = 0.08, max_hulls: int = 32, seed: int = 0) -> list[trimesh.Trimesh]:
     """CoACD on ``solid``: ``threshold`` is its concavity tolerance (relative), ``max_hulls`` caps the hull count."""
-    import coacd  # imported here: slow to import and only needed on request
+    try:
+        import coacd  # imported here: slow to import and only needed on request
+    except ImportError:
+        raise AssetError("convert.decomposition=coacd needs the coacd package: "
+                         "python -m pip install -c requirements.lock -e \".[coacd]\" (or set convert.decomposition=vhacd)") from None
 
     coacd.set_log_level("error")
     parts = coacd.run_coacd(

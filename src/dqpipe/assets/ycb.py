@@ -218,6 +218,8 @@ def convert_all(raw_root: str | Path, out_root: str | Path, object_ids: Sequence
             drop_seconds=convert_params.drop_seconds,
             drop_height_m=convert_params.drop_height_m,
             render_texture_px=convert_params.render_texture_px,
+            coacd_threshold=convert_params.coacd_threshold,
+            coacd_max_hulls=convert_params.coacd_max_hulls,
             contact=contact,
         )
         # In the log, not the manifest: an output must not change when nothing it depends on did (DVC would
