@@ -36,20 +36,26 @@ def test_episode_list_is_fixed_and_balanced():
     assert first != episode_list(8, 9, ids, (0.0, -0.5), (0.1, 0.1))
 
 
-def test_grasp_target_points_down_across_the_principal_axis():
+# The hand of the scene closes along the TCP's -x (offset ≈ π); the others stand for any other hand.
+@pytest.mark.parametrize("closing_yaw_offset_rad", [np.pi / 2, np.pi, np.pi - 1.6e-7, 0.0, 0.3, -0.7, 2.0])
+def test_grasp_target_points_down_across_the_principal_axis(closing_yaw_offset_rad):
     quat = spawn_quat_xyzw(BOX, 0.5)
     position, target = grasp_target(
-        BOX, [0.1, -0.5, 0.05], quat, 0.0, reference_yaw_rad=0.8, grasp_depth_m=0.03, closing_yaw_offset_rad=np.pi / 2
-    )
+        BOX, [0.1, -0.5, 0.05], quat, 0.0, reference_yaw_rad=0.8, grasp_depth_m=0.03,
+        closing_yaw_offset_rad=closing_yaw_offset_rad)
     approach = Rotation.from_quat(target).apply([0, 0, 1])
     np.testing.assert_allclose(approach, [0, 0, -1], atol=1e-12)
     assert position[2] == pytest.approx(0.1 - 0.03)
-    # Closing direction = TCP x turned by the offset: perpendicular to the box's long axis (yaw 0.3 + 0.5).
-    closing = Rotation.from_quat(target).apply([np.cos(np.pi / 2), np.sin(np.pi / 2), 0])
+    # Closing direction = TCP x turned by the offset about the TCP's z: perpendicular to the box's long axis (yaw
+    # 0.3 + 0.5). Regression: the target's yaw subtracted the offset, but the TCP's z points down, so a turn c about
+    # it is a turn -c about the table normal: the direction was off by 2c from perpendicular (0.56 at c = 0.3),
+    # right only for offsets that are multiples of π/2.
+    c = closing_yaw_offset_rad
+    closing = Rotation.from_quat(target).apply([np.cos(c), np.sin(c), 0])
     long_axis = [np.cos(0.8), np.sin(0.8), 0]
     assert abs(np.dot(closing, long_axis)) < 1e-9
-    # Two-fold symmetry: of yaw and yaw + π, the one nearest the reference (0.8).
-    assert abs(tcp_yaw(target) - 0.8) < np.pi / 2
+    # Two-fold symmetry: of yaw and yaw + π, the one nearest the reference (0.8; both equally near at c = π).
+    assert abs(tcp_yaw(target) - 0.8) <= np.pi / 2 + 1e-9
 
 
 def test_symmetric_yaw_choice():

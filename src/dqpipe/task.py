@@ -175,8 +175,10 @@ def grasp_target(
     ``min_height_m`` above the table, where the open fingertips would hit it.
     """
     principal_yaw_world = info.principal_yaw_rad + object_yaw_change(info, object_quat_xyzw)
-    # The closing direction must be perpendicular to the principal axis.
-    yaw = principal_yaw_world + np.pi / 2 - closing_yaw_offset_rad
+    # The closing direction must be perpendicular to the principal axis. The target's z points down (the half-turn
+    # about x below), so the offset c about the TCP's z is a turn of -c about the table normal: the closing direction's
+    # yaw is yaw - c.
+    yaw = principal_yaw_world + np.pi / 2 + closing_yaw_offset_rad
     yaw = wrap_angle(nearest_equivalent_yaw(yaw, info.symmetry, reference_yaw_rad))
     depth = min(grasp_depth_m, 0.5 * info.top_height_m)
     position = np.array(object_position_m, dtype=np.float64)
