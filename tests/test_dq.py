@@ -155,3 +155,29 @@ def test_non_unit_rotation_is_refused():
         dq.rotation_angle(np.array([1.1, 0, 0, 0, 0, 0, 0, 0]))
     with pytest.raises(ValueError, match=r"shape \(\.\.\., 8\)"):
         dq.mul(np.zeros(7), np.zeros(8))
+
+
+@SETTINGS
+@given(poses(), poses(), st.floats(-dq.UNIT_TOLERANCE, dq.UNIT_TOLERANCE), st.floats(-dq.UNIT_TOLERANCE, dq.UNIT_TOLERANCE))
+def test_every_pair_of_accepted_poses_has_a_theta_and_d(pose_a, pose_b, off_a, off_b):
+    """Regression: ``from_pose`` accepts a quaternion within UNIT_TOLERANCE of unit norm, but the difference of two
+    such (norm up to ~2·tolerance off) was refused by ``rotation_angle`` and ``translation_distance``:
+    ``rewards.dq_error`` raised for q = (0, 0, 0, 1 + 0.9e-6) against itself."""
+    (p_a, q_a), (p_b, q_b) = pose_a, pose_b
+    # Scaled to just inside the tolerance (the float of (1 + off) times a unit quaternion may land a hair past it).
+    a = dq.from_pose(p_a, q_a * (1 + 0.999 * off_a))
+    b = dq.from_pose(p_b, q_b * (1 + 0.999 * off_b))
+    difference = dq.diff(a, b)
+    theta, d = dq.rotation_angle(difference), dq.translation_distance(difference)
+    exact = dq.diff(dq.from_pose(p_a, q_a), dq.from_pose(p_b, q_b))
+    # θ does not depend on the norms; d (metres) moves by a few parts per million of the positions.
+    assert theta == pytest.approx(dq.rotation_angle(exact), abs=1e-9)
+    assert d == pytest.approx(dq.translation_distance(exact), rel=2e-5, abs=1e-5)
+
+
+def test_the_difference_of_a_pose_just_inside_the_tolerance_with_itself():
+    from dqpipe import rewards
+
+    q = [0.0, 0.0, 0.0, 1 + 0.9e-6]
+    error = rewards.dq_error([0, 0, 0], q, [0.1, 0, 0], q)
+    assert (error.theta, error.d) == (pytest.approx(0.0), pytest.approx(0.05, rel=1e-5))

@@ -19,6 +19,9 @@ import numpy as np
 
 UNIT_TOLERANCE = 1e-6
 """Largest accepted | ‖q_r‖ − 1 | before a rotation part counts as non-unit."""
+PRODUCT_TOLERANCE = 3 * UNIT_TOLERANCE
+"""The same for a product of two accepted rotation parts, as :func:`diff` gives (its norm is the product of theirs,
+up to (1 + t)² − 1 ≈ 2t off): what :func:`rotation_angle` and :func:`translation_distance` accept."""
 
 IDENTITY = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
 
@@ -54,13 +57,13 @@ def _as_dq(dq) -> np.ndarray:
     return dq
 
 
-def _require_unit(q: np.ndarray, what: str) -> None:
+def _require_unit(q: np.ndarray, what: str, tolerance: float = UNIT_TOLERANCE) -> None:
     norm = np.linalg.norm(q, axis=-1)
-    bad = np.abs(norm - 1.0) > UNIT_TOLERANCE
+    bad = np.abs(norm - 1.0) > tolerance
     if np.any(bad):
         worst = float(np.max(np.abs(norm - 1.0)))
         raise ValueError(
-            f"{what} is not a unit quaternion (| |q| - 1 | = {worst:.3g} > {UNIT_TOLERANCE}): normalise it first"
+            f"{what} is not a unit quaternion (| |q| - 1 | = {worst:.3g} > {tolerance}): normalise it first"
         )
 
 
@@ -150,7 +153,7 @@ def rotation_angle(dq) -> np.ndarray:
     i.e. half of all rotations would read above π. The absolute value makes θ(q) = θ(−q).
     """
     dq = _as_dq(dq)
-    _require_unit(dq[..., :4], "the rotation part")
+    _require_unit(dq[..., :4], "the rotation part", PRODUCT_TOLERANCE)
     return 2.0 * np.arctan2(np.linalg.norm(dq[..., 1:4], axis=-1), np.abs(dq[..., 0]))
 
 
@@ -161,6 +164,6 @@ def translation_distance(dq) -> np.ndarray:
     translation. Use :func:`translation` for the metric vector.
     """
     dq = _as_dq(dq)
-    _require_unit(dq[..., :4], "the rotation part")
+    _require_unit(dq[..., :4], "the rotation part", PRODUCT_TOLERANCE)
     q_r = dq[..., :4]
     return np.linalg.norm(_qmul(_qmul(_qconj(q_r), dq[..., 4:]), q_r), axis=-1)
