@@ -196,4 +196,6 @@ def test_the_wrapped_euler_measure_has_no_seam_at_the_tool_down_target():
     assert wrapped(position, a, position, b).theta == pytest.approx(2e-3)
     c = Rotation.from_euler("xyz", [2.0, 0.3, -0.4]).as_quat()
     far = position + [0.3, 0.0, 0.0]
-    assert wrapped(position, c, far, DOWN) == pytest.approx(euler_error(position, c, far, DOWN))
+    # Away from the seam the two agree (pytest.approx does not reach inside a dataclass: compare the fields).
+    away, raw = wrapped(position, c, far, DOWN), euler_error(position, c, far, DOWN)
+    assert (away.theta, away.d) == (pytest.approx(raw.theta, abs=1e-12), pytest.approx(raw.d, abs=1e-12))

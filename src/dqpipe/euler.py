@@ -35,7 +35,9 @@ def euler_distance(quat_a_xyzw, quat_b_xyzw) -> np.ndarray:
 def wrapped_euler_distance(quat_a_xyzw, quat_b_xyzw) -> np.ndarray:
     """The same Euler angles without the seam: the L2 norm of their difference with each component wrapped to
     (−π, π], radians (``reward: euler_wrapped``). Not the geodesic angle: still three angles of different
-    meaning added as one vector, which is the Euler baseline's other weakness."""
+    meaning added as one vector, which is the Euler baseline's other weakness. Near gimbal lock (pitch ±π/2, far
+    from the tool-down target's 0) roll and yaw trade places, and two nearly equal orientations can still read
+    far apart."""
     delta = euler_xyz_from_quat_xyzw(quat_b_xyzw) - euler_xyz_from_quat_xyzw(quat_a_xyzw)
     return np.linalg.norm(np.angle(np.exp(1j * delta)), axis=-1)
 

@@ -6,8 +6,8 @@ Representations (how θ and d are measured between the tool-centre point (TCP) a
   dual-quaternion difference ``conj(q_tcp) ⊗ q_target`` (``dqpipe.dq``). θ is the geodesic angle
   in [0, π]; d = ‖q_r*·q_d·q_r‖ is **half** the Euclidean distance, exactly as the paper writes it.
 - ``euler`` (the paper's baseline): θ is the L2 norm of the raw difference of extrinsic-XYZ Euler
-  angles (no wrapping, can reach ~2π·√3 for nearly equal orientations) and d the Euclidean
-  distance, in metres.
+  angles (no wrapping: ~2π for two nearly equal orientations either side of the roll seam, up to 3π
+  in all, since pitch spans only [−π/2, π/2]) and d the Euclidean distance, in metres.
 
 Forms (what is paid from the errors E(t) = λr·θ_t + λd·d_t of this step and the last):
 
@@ -32,7 +32,8 @@ Forms (what is paid from the errors E(t) = λr·θ_t + λd·d_t of this step and
   Why: with discount γ, r = Φ(s') − Φ(s) (Φ = −k·E) equals the shaping term γΦ(s') − Φ(s), which changes
   no policy's ranking, plus −(1 − γ)·k·E(s'). So the only thing that makes a SAC agent prefer *being at*
   the target over hovering near it is a per-step cost of (1 − γ)·k·E: 0.3·E at γ = 0.99 and k = 30,
-  worth 0.01 per step for 1 cm, below the entropy term's noise. ``error_cost`` adds w to that weight;
+  worth 0.01 per step for 1 cm under ``euler``'s d (0.005 under ``dq``'s, half the distance), below the
+  entropy term's noise. ``error_cost`` adds w to that weight;
   a lower ``sac.gamma`` raises it too (and shortens the horizon the critic must learn).
 
 Poses are given in one common frame (the robot base frame in the env): positions in metres,
