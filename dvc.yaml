@@ -13,11 +13,7 @@ stages:
       - src/dqpipe/io.py
       - src/dqpipe/assets/ycb_objects.csv
     params:
-      - assets
-      # The objects it fetches: objects.pretrain is always among objects.train (config.py), so a change of it alone
-      # re-runs nothing here.
-      - objects.train
-      - objects.held_out
+      - assets  # assets.objects: the objects it fetches; objects.* choose among them and re-run nothing here
     outs:
       - data/ycb/raw
       - data/robotiq/raw
@@ -38,8 +34,7 @@ stages:
       - src/dqpipe/physics.py
       - data/ycb/raw
     params:
-      - objects.train
-      - objects.held_out
+      - assets.objects
       - convert
     outs:
       - data/ycb/objects
@@ -71,7 +66,7 @@ stages:
       - data/ycb/objects.json
     params:
       - seed
-      - objects
+      - assets.objects
       - scene
       - env
     outs:

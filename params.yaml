@@ -14,6 +14,9 @@ assets:
   robotiq_base_url: https://github.com/ros-industrial-attic/robotiq/archive
   robotiq_commit: 45196f6558fe8ba9d89bc8a105396c68c3e7e892
   timeout_s: 60.0
+  # The YCB objects fetched, converted and checked in the scene: all (dqpipe/assets/ycb_objects.csv) or a list.
+  # objects: below chooses among them, so changing the training subset re-runs no pre-training.
+  objects: all
 
 objects:
   pretrain: 002_master_chef_can      # the object of pre-training (the paper: one; a list of ids for several)

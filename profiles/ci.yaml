@@ -1,5 +1,7 @@
 # The shortened pipeline: the full pipeline's stages and code paths, tiny budgets.
 # Every key here must exist in params.yaml (checked by dqpipe.profile and tests/test_profile.py).
+assets:
+  objects: [005_tomato_soup_can, 061_foam_brick, 077_rubiks_cube]   # the three below, not the catalogue's 15
 objects:
   pretrain: 061_foam_brick
   train: [061_foam_brick, 005_tomato_soup_can]

@@ -16,7 +16,7 @@ def main(params: Params, paths) -> None:
     # Imported here, after the params are validated: bad params fail fast, before PyBullet or torch load.
     from dqpipe.assets.ycb import convert_all, write_manifest
 
-    manifest = convert_all(paths.ycb_raw, paths.objects_dir, params.objects.all_ids(), params.convert)
+    manifest = convert_all(paths.ycb_raw, paths.objects_dir, params.assets.object_ids(), params.convert)
     write_manifest(paths.objects_manifest, manifest)
 
 

@@ -15,7 +15,7 @@ def main(params: Params, paths) -> None:
     # Imported here, after the params are validated: bad params fail fast, before PyBullet or torch load.
     from dqpipe.assets.fetch import fetch_all
 
-    fetch_all(params.assets, params.objects.all_ids(), paths.ycb_raw, paths.robotiq_raw)
+    fetch_all(params.assets, params.assets.object_ids(), paths.ycb_raw, paths.robotiq_raw)
 
 
 if __name__ == "__main__":

@@ -73,7 +73,8 @@ def small_params(base_params):
     """The repository params with small images, for fast env tests."""
     scene = dataclasses.replace(base_params.scene, camera_resolution=32)
     objects = dataclasses.replace(base_params.objects, pretrain=SCENE_OBJECTS[:1], train=SCENE_OBJECTS, held_out=())
-    return dataclasses.replace(base_params, scene=scene, objects=objects)
+    assets = dataclasses.replace(base_params.assets, objects=SCENE_OBJECTS)  # what scene_assets prepared
+    return dataclasses.replace(base_params, scene=scene, objects=objects, assets=assets)
 
 
 @pytest.fixture(scope="session")

@@ -66,6 +66,9 @@ def test_pretrain_objects_are_one_id_or_a_list():
         ("env.max_step_m", float("nan"), r"env.max_step_m must be a finite number, got nan"),
         ("scene.camera_fov_deg", 200.0, r"scene.camera_fov_deg=200.0 must be > 0 and < 180"),
         ("evaluate.episodes", 1, r"evaluate.episodes=1 must be >= 2 \(the camera check"),
+        ("assets.objects", ["002_master_chef_can", "999_nope"], r"unknown YCB object id '999_nope' in assets.objects"),
+        ("assets.objects", ["002_master_chef_can"], r"objects names 003_cracker_box, .*which assets.objects="
+                                                     r"\['002_master_chef_can'\] leaves out .*: add it to assets.objects"),
     ],
 )
 def test_bad_values_are_refused_with_the_fix(path, value, message):
@@ -231,3 +234,17 @@ def test_range_bounds_themselves_are_valid():
     data["finetune"]["warmup_steps"] = 16499
     params = params_from_dict(data)
     assert params.sac.gamma == 1.0 and params.sac.learning_starts == params.pretrain.steps - 1
+
+
+def test_the_prepared_objects_are_the_catalogue_or_a_list_that_holds_every_chosen_one():
+    """``assets.objects``: what fetch, convert and scene prepare, apart from the choice among them (``objects``), so
+    that a new fine-tuning subset changes no asset and re-runs no pre-training."""
+    from dqpipe.assets.catalogue import ycb_objects
+
+    assert params_from_dict(BASE).assets.object_ids() == tuple(sorted(ycb_objects()))
+    chosen = {"pretrain": "061_foam_brick", "train": ["061_foam_brick", "005_tomato_soup_can"], "held_out": []}
+    params = params_from_dict(with_change("objects", chosen))
+    assert params.assets.object_ids() == tuple(sorted(ycb_objects()))  # all: the catalogue whatever objects chooses
+    listed = with_change("objects", chosen)
+    listed["assets"]["objects"] = ["077_rubiks_cube", "061_foam_brick", "005_tomato_soup_can"]
+    assert params_from_dict(listed).assets.object_ids() == ("005_tomato_soup_can", "061_foam_brick", "077_rubiks_cube")

@@ -170,6 +170,7 @@ READ_BUT_UNUSED = {
     ("scene", "reward"): "the scene checks build an env only to render it: they take no step, so earn no reward",
     ("scene", "reward_form"): "as reward",
     ("scene", "reward_params"): "as reward",
+    ("scene", "objects"): "its env is given assets.objects; ReachEnv falls back on objects.train only without ids",
     ("pretrain", "finetune"): "dqpipe.learn.train reads it only for the finetune stage",
     ("finetune", "pretrain"): "dqpipe.learn.train reads it only for the pretrain stage",
 }

@@ -71,6 +71,16 @@ class AssetsParams:
     robotiq_base_url: str
     robotiq_commit: str
     timeout_s: float = dataclasses.field(default=60.0, metadata=_check(_positive))
+    objects: tuple[str, ...] = dataclasses.field(default=("all",), metadata={"one_or_list": True})
+    """The YCB ids the fetch, convert and scene stages prepare: ``all`` (the catalogue,
+    ``dqpipe/assets/ycb_objects.csv``) or a list; ``objects.*`` choose among them. Apart from ``objects`` so that a
+    change of the training or held-out subset changes no prepared asset, and re-runs no pre-training."""
+
+    def object_ids(self) -> tuple[str, ...]:
+        """The ids to prepare, sorted (``all``: every id of the catalogue)."""
+        from dqpipe.assets.catalogue import ycb_objects  # the catalogue is data of the assets layer
+
+        return tuple(sorted(ycb_objects() if self.objects == ("all",) else set(self.objects)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -418,7 +428,7 @@ def params_from_dict(data: dict) -> Params:
         raise ConfigError("evaluate.workers is now the top-level workers (it counts the training's posed-scene "
                           "processes too): move it out of the evaluate section")
     params = _build(Params, data, "")
-    _check_objects(params.objects)
+    _check_objects(params.objects, params.assets)
     _check_evaluate(params.evaluate)
     _check_ranges(params)
     if params.finetune.warmup_steps < params.sac.batch_size:
@@ -471,11 +481,17 @@ def _check_evaluate(evaluate: EvaluateParams) -> None:
         )
 
 
-def _check_objects(objects: ObjectsParams) -> None:
+def _check_objects(objects: ObjectsParams, assets: AssetsParams) -> None:
     # Imported here: the catalogue is data of the assets layer, config only reads it.
     from dqpipe.assets.catalogue import validate_object_ids
 
+    if assets.objects != ("all",):
+        validate_object_ids(assets.objects, where="assets.objects")
     validate_object_ids(objects.all_ids(), where="objects")
+    unprepared = [object_id for object_id in objects.all_ids() if object_id not in assets.object_ids()]
+    if unprepared:
+        raise ConfigError(f"objects names {', '.join(unprepared)}, which assets.objects={list(assets.objects)!r} leaves out "
+                          "(no stage fetches or converts it): add it to assets.objects, or set assets.objects: all")
     outside = [object_id for object_id in objects.pretrain if object_id not in objects.train]
     if not objects.pretrain or outside:
         raise ConfigError(

@@ -112,7 +112,7 @@ def build_scene(
     rest_tolerance_rad: float = 0.05,
 ) -> dict:
     """Build and check the scene; write ``out_dir`` and ``previews_dir`` only if every check passes."""
-    object_ids = params.objects.all_ids()
+    object_ids = params.assets.object_ids()
     with atomic_dir(out_dir) as staging, atomic_dir(previews_dir) as previews:
         build_robot_urdf(robotiq_root, staging / "robot", light_meshes=params.scene.light_meshes)
         for item in (staging / "robot").iterdir():
@@ -134,7 +134,8 @@ def build_scene(
                         f"{object_id} does not rest on the table (moved {check['moved_m'] * 1000:.1f} mm, tilted {check['tilt_rad']:.3f} rad): "
                         "re-run `dvc repro convert --force` with a longer convert.drop_seconds"
                     )
-            observation, _ = env.reset(options={"episode": EpisodeSpec(params.objects.pretrain[0], tuple(params.scene.spawn_center_xy_m), 0.0)})
+            # The camera check on the first prepared object: the scene depends on no choice among them.
+            observation, _ = env.reset(options={"episode": EpisodeSpec(object_ids[0], tuple(params.scene.spawn_center_xy_m), 0.0)})
             images = observation["images"]
             resolution = params.scene.camera_resolution
             if images.shape != (6, resolution, resolution) or images.dtype != np.uint8:

@@ -80,7 +80,7 @@ def load_catalogue(manifest_path: Path, object_ids) -> dict[str, ObjectInfo]:
     catalogue = {}
     for object_id in object_ids:
         if object_id not in objects:
-            raise AssetError(f"object {object_id} is not in {manifest_path}: add it to objects.* in params.yaml and run `dvc repro convert`")
+            raise AssetError(f"object {object_id} is not in {manifest_path}: add it to assets.objects in params.yaml (or set it to all) and run `dvc repro convert`")
         entry = objects[object_id]
         symmetry = entry["symmetry"]
         catalogue[object_id] = ObjectInfo(
