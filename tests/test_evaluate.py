@@ -45,6 +45,26 @@ def tiny_model(small_params, scene_assets, tmp_path_factory):
     return params, root / "run" / "best_model.zip"
 
 
+def test_loading_an_agent_leaves_the_process_random_generators_alone(tiny_model):
+    """SB3's load seeds torch's, numpy's and Python's global generators from the saved model's seed. Regression: a
+    validation round in the training process (``workers: 1``) so restarted the training's random draws after every
+    round, and a run with one worker differed from one with two, although no result may depend on ``workers``."""
+    import random
+
+    import torch
+
+    from dqpipe.learn.agent import load_agent
+
+    params, model_path = tiny_model
+    torch.manual_seed(123), np.random.seed(123), random.seed(123)
+    torch.rand(3), np.random.rand(3), random.random()  # states no seed gives
+    before = torch.get_rng_state(), np.random.get_state(), random.getstate()
+    load_agent(model_path, params.scene.camera_resolution)
+    after = torch.get_rng_state(), np.random.get_state(), random.getstate()
+    assert torch.equal(before[0], after[0])
+    assert all(np.array_equal(a, b) for a, b in zip(before[1], after[1])) and before[2] == after[2]
+
+
 def test_a_path_that_is_no_saved_agent_gets_one_line_with_the_fix(tmp_path):
     """Regression: a truncated or foreign file, a zip without an agent's contents, or the run folder instead of its
     .zip ended in SB3's ValueError, KeyError or an IsADirectoryError traceback."""

@@ -403,6 +403,67 @@ def _killed_after_checkpoint(training: TrainingRun, at_step: int) -> None:
     assert training.last_checkpoint == at_step
 
 
+def test_a_run_resumed_from_the_checkpoint_of_its_last_step_ends_as_the_uninterrupted_one(tiny_params, scene_assets,
+                                                                                           tmp_path):
+    """The last validation falls on the last rollout (48 steps, validated every 24, train_freq 3): its checkpoint owes
+    the update SB3 makes after it. Regression: a run killed after that checkpoint resumed with nothing left to
+    learn, skipped that update, and published final weights one update short of the uninterrupted run's."""
+    assert tiny_params.pretrain.steps % tiny_params.pretrain.eval_every == 0
+    assert tiny_params.pretrain.steps % tiny_params.sac.train_freq == 0
+    whole, whole_paths = run(tiny_params, "pretrain", tmp_path / "whole", scene_assets)
+    paths = RunPaths(tmp_path / "cut" / "models" / "pretrain", tmp_path / "cut" / "metrics" / "pretrain")
+
+    def training():
+        return TrainingRun(tiny_params, "pretrain", paths, scene_dir=scene_assets.scene_dir,
+                           objects_manifest=scene_assets.objects_manifest, progress_bar=False)
+
+    _killed_after_checkpoint(training(), at_step=tiny_params.pretrain.steps)
+    resumed = training().run()
+    assert resumed["resumed_from_step"] == tiny_params.pretrain.steps
+    final = [ImageSAC.load(str(p.run_dir / "final_model.zip"), device="cpu") for p in (whole_paths, paths)]
+    live, cut = (_parameters(model) for model in final)
+    assert all(torch.equal(live[key], cut[key]) for key in live)
+
+
+@pytest.mark.slow
+def test_a_run_is_the_same_whatever_the_worker_count_of_its_validation_rounds(tiny_params, scene_assets, tmp_path):
+    """``workers`` is no stage's dependency and not in the fingerprint, since no result depends on it. Regression: with
+    one worker the validation round loaded the agent in the training process, SB3's load reseeded the global
+    generators, and the training after each round (episodes, weights) differed from a run with two workers."""
+    outputs = []
+    for workers in (1, 2):
+        _, paths = run(dataclasses.replace(tiny_params, workers=workers), "pretrain", tmp_path / f"workers{workers}",
+                       scene_assets)
+        outputs.append(((paths.metrics_dir / "episodes.csv").read_text(),
+                        _parameters(ImageSAC.load(str(paths.run_dir / "final_model.zip"), device="cpu"))))
+    (episodes_one, weights_one), (episodes_two, weights_two) = outputs
+    assert episodes_one == episodes_two
+    assert all(torch.equal(weights_one[key], weights_two[key]) for key in weights_one)
+
+
+def test_fine_tuning_draws_other_episodes_than_pre_training_on_the_same_objects(tiny_params, scene_assets):
+    """Each stage seeds its agent and env from ``stage_seed``: pre-training from the run's seed, fine-tuning from one
+    derived from it. Regression: both took the seed, so with the same objects (profiles/learn.yaml) fine-tuning's
+    episodes were pre-training's first ones again, object, spawn and yaw alike."""
+    from dqpipe.env import ReachEnv
+    from dqpipe.learn.train import stage_seed
+
+    assert stage_seed(tiny_params.seed, "pretrain") == tiny_params.seed
+    assert stage_seed(tiny_params.seed, "finetune") not in (tiny_params.seed, stage_seed(tiny_params.seed + 1, "finetune"))
+    env = ReachEnv(params=tiny_params, scene_dir=scene_assets.scene_dir, objects_manifest=scene_assets.objects_manifest)
+    try:
+        def first_episodes(stage):  # where each of the first five episodes puts the target
+            _, info = env.reset(seed=stage_seed(tiny_params.seed, stage))
+            targets = [tuple(info["target_position"])]
+            for _ in range(4):
+                targets.append(tuple(env.reset()[1]["target_position"]))
+            return targets
+        assert first_episodes("pretrain") == first_episodes("pretrain")
+        assert first_episodes("pretrain") != first_episodes("finetune")
+    finally:
+        env.close()
+
+
 def test_resumed_run_continues_the_training_episodes_and_warmup_actions_of_the_interrupted_one(
         tiny_params, scene_assets, tmp_path, monkeypatch):
     """A run killed right after its checkpoint (mid-episode, inside the random warm-up) and resumed draws the same

@@ -27,8 +27,10 @@ Load a saved model with ``ImageSAC.load`` (not ``SAC.load``, whose ``train`` doe
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import pickle
+import random
 import threading
 import zipfile
 from collections.abc import Sequence
@@ -163,6 +165,17 @@ class ImageSAC(SAC):
         if self.pending_updates:
             steps, self.pending_updates = self.pending_updates, 0
             self.train(gradient_steps=steps, batch_size=self.batch_size)
+
+    def finish_pending_updates(self) -> None:
+        """The owed update of a run resumed from a checkpoint at its very last step, which calls no ``learn`` (and
+        so no rollout, where :meth:`apply_pending_updates` runs): outside SB3's loop, whose logger it then needs."""
+        if self.pending_updates:
+            from stable_baselines3.common.logger import configure
+
+            if getattr(self, "_logger", None) is None:
+                self.set_logger(configure(None, [""]))  # the records of one update: nowhere, as nothing follows
+            self.apply_pending_updates()
+            self.synchronize()
 
     def collect_rollouts(self, env, callback, train_freq, replay_buffer, *args, **kwargs):
         self.apply_pending_updates()
@@ -319,7 +332,8 @@ class ImageSAC(SAC):
                 if snapshots is None:
                     aux_features, aux_obs = features, obs
                 else:
-                    aux_obs = snapshots.sample(batch_size, self.augment_pad)
+                    # Rendered and kept on the CPU; the replay buffer's batches come on the device, these must too.
+                    aux_obs = {key: value.to(self.device) for key, value in snapshots.sample(batch_size, self.augment_pad).items()}
                     aux_features = self.policy.encode(aux_obs[IMAGES_KEY])
                 aux_loss = self.policy.aux_loss(aux_features, aux_obs)
                 aux_losses.append(aux_loss.item())
@@ -499,6 +513,25 @@ def make_agent(
     )
 
 
+@contextlib.contextmanager
+def global_random_state_kept():
+    """Leave the process's global random generators (torch's, CUDA's where present, numpy's, Python's) as they were.
+
+    Why: SB3's ``load`` seeds them all from the saved model's seed. A validation round that loads the agent in the
+    training process (``workers: 1``) so restarted the training's exploration, entropy and posed-scene draws from one
+    fixed state after every round, and a run came out differently with one worker than with two."""
+    torch_state, numpy_state, python_state = th.get_rng_state(), np.random.get_state(), random.getstate()
+    cuda_states = th.cuda.get_rng_state_all() if th.cuda.is_available() else None
+    try:
+        yield
+    finally:
+        th.set_rng_state(torch_state)
+        np.random.set_state(numpy_state)
+        random.setstate(python_state)
+        if cuda_states is not None:
+            th.cuda.set_rng_state_all(cuda_states)
+
+
 def load_agent(path: str | Path, camera_resolution: int, device: str = "cpu") -> ImageSAC:
     """A saved ``ImageSAC`` (e.g. ``models/finetune/best_model.zip``), checked against the scene it will see: its
     images are ``camera_resolution`` pixels square (``params.scene.camera_resolution``), or a ``ConfigError`` naming
@@ -507,7 +540,8 @@ def load_agent(path: str | Path, camera_resolution: int, device: str = "cpu") ->
     if Path(path).is_dir():
         raise AssetError(f"model {path} is a folder: give the .zip inside it (e.g. {Path(path) / 'best_model.zip'})")
     try:
-        model = ImageSAC.load(str(path), device=device)
+        with global_random_state_kept():
+            model = ImageSAC.load(str(path), device=device)
     except (ValueError, KeyError, EOFError, RuntimeError, zipfile.BadZipFile, pickle.UnpicklingError) as exc:
         reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise AssetError(f"model {path} is not a saved agent ({reason}): re-run the stage that wrote it "

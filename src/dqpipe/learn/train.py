@@ -77,6 +77,16 @@ from dqpipe.workers import job_executor, start_fork_server, worker_count
 
 STAGES = ("pretrain", "finetune")
 SNAPSHOT_STREAM = 13  # the posed scenes' seeds: apart from the training, validation and evaluation episodes
+FINETUNE_STREAM = 17  # fine-tuning's agent and env seed: apart from pre-training's
+
+
+def stage_seed(seed: int, stage: str) -> int:
+    """The seed of a training stage's agent and env (its episode draws, exploration, warm-up): ``seed`` itself for
+    pre-training, one derived from it for fine-tuning. Regression: both stages took ``seed``, so where they train on
+    the same objects (profiles/learn.yaml) fine-tuning drew pre-training's first episodes again, one for one."""
+    if stage == "pretrain":
+        return seed
+    return int(np.random.SeedSequence([seed, FINETUNE_STREAM]).generate_state(1)[0])
 EPISODE_FIELDS = ("step", "episode", "return", "length", "object_id", "table_contacts", "knock_overs", "ik_failures",
                   "linear_error_m", "angle_error_rad")
 
@@ -332,7 +342,7 @@ class TrainingRun:
         # Every check (the replay buffer's memory guard among them) runs before any old output is touched.
         continuing = self.init_model is not None
         self.model = make_agent(
-            env, sac, self.params.seed, tensorboard_log=str(self.paths.run_dir / "tb"),
+            env, sac, stage_seed(self.params.seed, self.stage), tensorboard_log=str(self.paths.run_dir / "tb"),
             # Fine-tuning continues a trained agent: no second random warm-up, only its own behaviour or
             # demonstrations of the new objects before the first update.
             learning_starts=self.params.finetune.warmup_steps if continuing else None,
@@ -351,6 +361,8 @@ class TrainingRun:
             if (checkpoint / "rng.pt").exists():
                 rng = torch.load(checkpoint / "rng.pt")
                 torch.set_rng_state(rng["torch"])
+                if rng.get("torch_cuda") is not None and torch.cuda.is_available():
+                    torch.cuda.set_rng_state_all(rng["torch_cuda"])
                 self.model.restore_rng_state(rng)
                 self._continue_episode(rng["env_draw"], rng["env_actions"])
             self.model.num_timesteps = done_steps
@@ -487,6 +499,10 @@ class TrainingRun:
                 total_timesteps=remaining, callback=_TrainingCallback(self), reset_num_timesteps=not self.resumed,
                 progress_bar=self.progress_bar, tb_log_name=self.stage,
             )
+        else:
+            # Resumed from the checkpoint of the last step, taken inside SB3's last rollout: the update SB3 made
+            # after it (regression: skipped, so the final weights were one update short of the uninterrupted run's).
+            self.model.finish_pending_updates()
         # SB3 collects train_freq steps at a time, so a run may end a few steps past a validation.
         if self.last_validated is None or self.model.num_timesteps - self.last_validated >= self.params.sac.train_freq:
             self.validate_and_checkpoint(self.model.num_timesteps)
@@ -584,8 +600,11 @@ class TrainingRun:
             env = self.model.get_env()
             [env_draw], [env_actions] = env.get_attr("episode_draw_state"), env.get_attr("episode_actions")
             actions = torch.from_numpy(np.stack(env_actions)) if env_actions else torch.zeros((0, *env.action_space.shape))
+            # CUDA's generator too where present: the actor samples from it on a GPU.
             torch.save({"torch": torch.get_rng_state(), **self.model.rng_state(), "env_draw": env_draw,
-                        "env_actions": actions}, checkpoint / "rng.pt")
+                        "env_actions": actions,
+                        "torch_cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None},
+                       checkpoint / "rng.pt")
             write_json_atomic(checkpoint / "state.json", {
                 "fingerprint": self.fingerprint, "steps": step, "episodes": self.episode_count, "best": self.best,
                 "update_pending": update_pending, "last_validated": self.last_validated,
