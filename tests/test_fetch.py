@@ -264,6 +264,7 @@ def use_mirror(params: dict) -> None:
     params["assets"]["ycb_base_url"] = YCB_MIRROR_URL
     params["assets"]["robotiq_base_url"] = ROBOTIQ_MIRROR_URL
     params["objects"].update(pretrain=OBJECTS[0], train=[OBJECTS[0]], held_out=[OBJECTS[1]])
+    params["assets"]["objects"] = list(OBJECTS)  # what the stage fetches (all: the 15 of the catalogue)
 
 
 def test_stage_with_bad_params_prints_one_error_line(tmp_path):
