@@ -47,6 +47,11 @@ convert:
   render_texture_px: 1024            # render texture's longer side at most (the scans' are 4096); 0: the scan's own
   coacd_threshold: 0.08              # decomposition: coacd only: concavity tolerance (relative to the object's size)
   coacd_max_hulls: 32                # decomposition: coacd only: most convex hulls per object
+  contact:                           # every object's contact properties, in its URDF (PyBullet's meanings)
+    lateral_friction: 0.8
+    rolling_friction: 0.0
+    spinning_friction: 0.0
+    restitution: 0.0
 
 scene:
   table_size_m: [1.2, 1.0, 0.05]

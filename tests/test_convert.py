@@ -189,6 +189,25 @@ def test_coacd_decomposes_an_object_into_hulls_that_rest_on_the_table(tmp_path, 
     assert_each_object_stays_at_its_resting_pose(tmp_path, manifest)
 
 
+def test_the_objects_contact_properties_come_from_the_params(tmp_path, extract):
+    """``convert.contact`` (were literals of the code): written into the URDF PyBullet loads and into the manifest."""
+    from dqpipe.config import ContactParams
+
+    extract("061_foam_brick", tmp_path / "raw")
+    contact = ContactParams(lateral_friction=0.5, rolling_friction=0.001, spinning_friction=0.002, restitution=0.1)
+    manifest = convert_all(tmp_path / "raw", tmp_path / "objects", ("061_foam_brick",),
+                           dataclasses.replace(PARAMS, contact=contact))
+    entry = manifest["objects"]["061_foam_brick"]
+    assert entry["contact"] == dataclasses.asdict(contact)
+    cid = _client()
+    try:
+        info = p.getDynamicsInfo(_load(tmp_path, entry, cid), -1, physicsClientId=cid)
+        # (mass, lateral friction, ..., restitution, rolling friction, spinning friction, ...)
+        assert (info[1], info[5], info[6], info[7]) == pytest.approx((0.5, 0.1, 0.001, 0.002))
+    finally:
+        p.disconnect(cid)
+
+
 def test_coacd_without_its_package_is_one_line_naming_the_install(tmp_path, extract, monkeypatch):
     """Regression: a ModuleNotFoundError traceback (coacd is an optional extra, not installed by default)."""
     monkeypatch.setitem(sys.modules, "coacd", None)  # import coacd then raises ImportError

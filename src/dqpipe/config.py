@@ -98,6 +98,17 @@ class ObjectsParams:
 
 
 @dataclasses.dataclass(frozen=True)
+class ContactParams:
+    """An object's contact properties (PyBullet's meanings: Coulomb and torsional/rolling friction coefficients,
+    restitution), written into its URDF by the convert stage and used by its drop test."""
+
+    lateral_friction: float = dataclasses.field(default=0.8, metadata=_check(_non_negative))
+    rolling_friction: float = dataclasses.field(default=0.0, metadata=_check(_non_negative))
+    spinning_friction: float = dataclasses.field(default=0.0, metadata=_check(_non_negative))
+    restitution: float = dataclasses.field(default=0.0, metadata=_check(_non_negative))
+
+
+@dataclasses.dataclass(frozen=True)
 class ConvertParams:
     decomposition: Literal["vhacd", "coacd"]
     render_triangles: int = dataclasses.field(metadata=_check(_positive))
@@ -110,6 +121,8 @@ class ConvertParams:
     """``decomposition: coacd`` only: CoACD's concavity tolerance, relative to the object's size."""
     coacd_max_hulls: int = dataclasses.field(default=32, metadata=_check(_positive))
     """``decomposition: coacd`` only: the most convex hulls per object."""
+    contact: ContactParams = ContactParams()
+    """Every object's contact properties (a params file without them: the values every run so far used)."""
 
 
 @dataclasses.dataclass(frozen=True)

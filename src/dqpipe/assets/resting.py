@@ -15,20 +15,12 @@ from pathlib import Path
 import numpy as np
 import pybullet as p
 
+from dqpipe.config import ContactParams
 from dqpipe.physics import TIME_STEP_S
 
 # ----------------------------------------------------------------------------------------------
 # Resting pose: drop test
 # ----------------------------------------------------------------------------------------------
-
-@dataclasses.dataclass(frozen=True)
-class ContactParams:
-    """Contact properties written into the URDF and used by the drop test (PyBullet's meanings)."""
-
-    lateral_friction: float = 0.8
-    rolling_friction: float = 0.0
-    spinning_friction: float = 0.0
-    restitution: float = 0.0
 
 
 SIM_HZ = 1.0 / TIME_STEP_S

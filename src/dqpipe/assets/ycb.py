@@ -104,9 +104,9 @@ def convert_object(
     drop_seconds: float,
     drop_height_m: float,
     render_texture_px: int = 0,
-    contact: ContactParams = ContactParams(),
-    coacd_threshold: float = 0.08,
-    coacd_max_hulls: int = 32,
+    contact: ContactParams,
+    coacd_threshold: float,
+    coacd_max_hulls: int,
 ) -> dict:
     """Convert one raw scan ``{raw_root}/{object_id}/google_16k`` into ``{out_root}/{object_id}/``.
 
@@ -194,7 +194,7 @@ def convert_object(
     }
 
 
-def convert_all(raw_root: str | Path, out_root: str | Path, object_ids: Sequence[str], convert_params, *, contact: ContactParams = ContactParams()) -> dict:
+def convert_all(raw_root: str | Path, out_root: str | Path, object_ids: Sequence[str], convert_params) -> dict:
     """Convert every object; return the manifest ``{"version", "objects": {id: entry}}``.
 
     ``convert_params``: a :class:`dqpipe.config.ConvertParams`. Masses come from the YCB catalogue.
@@ -220,7 +220,7 @@ def convert_all(raw_root: str | Path, out_root: str | Path, object_ids: Sequence
             render_texture_px=convert_params.render_texture_px,
             coacd_threshold=convert_params.coacd_threshold,
             coacd_max_hulls=convert_params.coacd_max_hulls,
-            contact=contact,
+            contact=convert_params.contact,
         )
         # In the log, not the manifest: an output must not change when nothing it depends on did (DVC would
         # re-run every stage after convert, and a carried grid run would start over).
