@@ -182,6 +182,29 @@ def test_object_is_held_while_reaching_only_when_static(make_env, reach_object):
         assert moved > 0.05
 
 
+@pytest.mark.parametrize("reach_object", ["static", "dynamic"])
+def test_the_target_is_the_grasp_of_where_the_object_is_after_each_step(make_env, reach_object):
+    """With ``reach_object: dynamic`` the arm can push the object: the target (so the reward, the oracle and the
+    errors) follows it. Regression: it stayed where the object was at reset. A held object does not move, and
+    its target is the reset's, bit for bit."""
+    env = make_env(reach_object=reach_object, max_steps=40)
+    _, info = env.reset(seed=0, options={"episode": EpisodeSpec("061_foam_brick", (0.0, -0.5), 0.0)})
+    unwrapped = env.unwrapped
+    at_reset = np.array(info["target_position"])
+    position, quat = unwrapped.object_pose()
+    # Moved 6 cm as a push would move it (only the free object: a held one cannot be pushed).
+    if reach_object == "dynamic":
+        unwrapped.world.set_body_pose(unwrapped.object_body,
+                                      *unwrapped.world.pose_base_to_world(position + [0.06, 0.0, 0.0], quat))
+    _, _, _, _, info = env.step(np.zeros(6, dtype=np.float32))
+    moved_to, _ = unwrapped.object_pose()
+    if reach_object == "dynamic":
+        assert np.allclose(info["target_position"][:2], moved_to[:2], atol=1e-9)
+        assert info["target_position"][0] == pytest.approx(at_reset[0] + 0.06, abs=0.005)
+    else:
+        assert np.array_equal(info["target_position"], at_reset)
+
+
 def test_released_object_falls_with_its_real_mass(make_env):
     env = make_env(reach_object="static")
     env.reset(seed=0, options={"episode": EpisodeSpec("061_foam_brick", (0.0, -0.5), 0.0)})

@@ -291,12 +291,7 @@ class ReachTask:
         """Place ``spec``'s object, compute its grasp target and the starting error; returns the error."""
         self.episode = spec
         self._place_object(spec)
-        object_position, object_quat = self.object_pose()
-        self.target_position, self.home_target_quat_xyzw = grasp_target(
-            self.catalogue[spec.object_id], object_position, object_quat, self.table_top_base_z_m,
-            reference_yaw_rad=self.reference_yaw_rad, grasp_depth_m=self.cfg.grasp_depth_m,
-            closing_yaw_offset_rad=self.closing_yaw_offset_rad, min_height_m=self.cfg.min_tcp_height_m,
-        )
+        self._aim_at_the_object()
         self.target_quat_xyzw = self.target_quat_for(tcp_quat_xyzw)
         self.previous_error = self.measure(tcp_position, tcp_quat_xyzw, self.target_position, self.target_quat_xyzw)
         self.steps = 0
@@ -306,6 +301,10 @@ class ReachTask:
     def step(self, tcp_position, tcp_quat_xyzw, *, table_contact: bool, ik_failed: bool):
         """Score a finished step from the TCP pose after it: (reward, error, knocked_over, truncated)."""
         self.steps += 1
+        if self.cfg.reach_object == "dynamic":
+            # The arm can push a free object: the target is the grasp of where it is now. Regression: it stayed
+            # where the object was at reset, so the reward, the oracle and the errors aimed at an empty place.
+            self._aim_at_the_object()
         self.target_quat_xyzw = self.target_quat_for(tcp_quat_xyzw)
         error = self.measure(tcp_position, tcp_quat_xyzw, self.target_position, self.target_quat_xyzw)
         reward = self.reward_fn(error, self.previous_error, self.reward_params,
@@ -316,6 +315,15 @@ class ReachTask:
         self.events["knock_overs"] += knocked_over
         self.events["ik_failures"] += ik_failed
         return float(reward), error, knocked_over, self.steps >= self.cfg.max_steps
+
+    def _aim_at_the_object(self) -> None:
+        """The grasp target (position and the home orientation) of the object's pose now."""
+        object_position, object_quat = self.object_pose()
+        self.target_position, self.home_target_quat_xyzw = grasp_target(
+            self.catalogue[self.episode.object_id], object_position, object_quat, self.table_top_base_z_m,
+            reference_yaw_rad=self.reference_yaw_rad, grasp_depth_m=self.cfg.grasp_depth_m,
+            closing_yaw_offset_rad=self.closing_yaw_offset_rad, min_height_m=self.cfg.min_tcp_height_m,
+        )
 
     def target_quat_for(self, tcp_quat_xyzw) -> np.ndarray:
         """The target orientation (quat_xyzw, base frame) in force while the TCP has this orientation: the home
