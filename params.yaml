@@ -60,6 +60,8 @@ scene:
   spawn_center_xy_m: [0.0, -0.5]     # object spawn region, robot base frame
   spawn_half_extent_m: [0.12, 0.10]
   light_meshes: true                 # render the arm with its collision meshes
+  table_friction: 1.0                # the table top's Coulomb friction (PyBullet's lateralFriction)
+  finger_pad_friction: 1.0           # the same for the fingers' links (the objects': convert.contact)
   camera_resolution: 84              # square images, pixels
   camera_fov_deg: 42.0               # D435i colour sensor's vertical FOV (square crop)
   depth_near_m: 0.05

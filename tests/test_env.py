@@ -1,5 +1,6 @@
 """The reach env on a real PyBullet scene built from the offline mirror."""
 
+import dataclasses
 from pathlib import Path
 
 import gymnasium
@@ -203,6 +204,25 @@ def test_the_target_is_the_grasp_of_where_the_object_is_after_each_step(make_env
         assert info["target_position"][0] == pytest.approx(at_reset[0] + 0.06, abs=0.005)
     else:
         assert np.array_equal(info["target_position"], at_reset)
+
+
+def test_the_table_and_finger_friction_come_from_the_scene_params(scene_assets, small_params):
+    """``scene.table_friction`` and ``scene.finger_pad_friction`` (were literals of the code) reach PyBullet."""
+    import pybullet as p
+
+    from dqpipe.env import ReachEnv
+
+    scene = dataclasses.replace(small_params.scene, table_friction=0.6, finger_pad_friction=1.3)
+    env = ReachEnv(params=dataclasses.replace(small_params, scene=scene), scene_dir=scene_assets.scene_dir,
+                   objects_manifest=scene_assets.objects_manifest)
+    try:
+        cid = env.world.client_id
+        assert p.getDynamicsInfo(env.table_id, -1, physicsClientId=cid)[1] == pytest.approx(0.6)
+        finger_links = [link for finger in env.robot.gripper.fingers.values() for link in finger.links]
+        assert finger_links and all(p.getDynamicsInfo(env.robot.body, link, physicsClientId=cid)[1] == pytest.approx(1.3)
+                                    for link in finger_links)
+    finally:
+        env.close()
 
 
 def test_released_object_falls_with_its_real_mass(make_env):

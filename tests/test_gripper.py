@@ -62,7 +62,7 @@ class _Scene:
     def __init__(self, robot_dir: Path):
         # A World for its client (gravity, 240 Hz); the test lays its own plane instead of the table.
         self.world = World(table_size_m=(1.0, 1.0, 0.05), table_top_z_m=0.0, robot_base_xyz_m=(0.0, 0.0, 0.0),
-                           spawn_center_xy_m=(0.0, 0.0), spawn_half_extent_m=(0.1, 0.1))
+                           spawn_center_xy_m=(0.0, 0.0), spawn_half_extent_m=(0.1, 0.1), table_friction=1.0)
         self.client = self.world.client_id
         plane_shape = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=self.client)
         self.plane = p.createMultiBody(0, plane_shape, physicsClientId=self.client)
@@ -78,7 +78,7 @@ class _Scene:
         self.arm = [names[n] for n in layout["arm_joints"]]
         self.movable = names["movable"]
         self.tcp = names["link:" + layout["tcp_link"]]
-        self.gripper = Gripper.from_robot_json(self.world, self.robot, layout)
+        self.gripper = Gripper.from_robot_json(self.world, self.robot, layout, pad_friction=1.0)  # the scene's
         self.gripper.reset_open()
         for j, q in zip(self.arm, HOME_RAD):
             p.resetJointState(self.robot, j, q, physicsClientId=self.client)

@@ -140,6 +140,10 @@ class SceneParams:
     """The square images' field of view, degrees (every camera; ``dqpipe.sim.cameras``)."""
     depth_near_m: float = dataclasses.field(default=0.05, metadata=_check(_positive))
     depth_far_m: float = dataclasses.field(default=2.0, metadata=_check(_positive))
+    table_friction: float = dataclasses.field(default=1.0, metadata=_check(_non_negative))
+    """The table top's Coulomb friction coefficient (PyBullet's lateralFriction)."""
+    finger_pad_friction: float = dataclasses.field(default=1.0, metadata=_check(_non_negative))
+    """The same for every link of the three fingers (with PyBullet's friction anchors: ``dqpipe.sim.gripper``)."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -74,7 +74,7 @@ class Gripper:
         grip_torque_nm: float = 2.0,
         stall_rad: float = 0.25,
         contact_distance_m: float = 0.001,
-        pad_friction: float = 1.0,
+        pad_friction: float,
         friction_anchor: bool = True,
         scissor_rad: float = 0.0,
         scissor_torque_nm: float = 20.0,

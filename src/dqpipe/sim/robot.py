@@ -56,7 +56,7 @@ class Robot:
         flange_to_tcp = pose_matrix(layout["flange_to_tcp"]["xyz_m"], layout["flange_to_tcp"]["quat_xyzw"])
         self.arm = Arm(world, self.body, [joints[name] for name in layout["arm_joints"]],
                        world.link_index(self.body, layout["tcp_link"]), flange_to_tcp)
-        self.gripper = Gripper.from_robot_json(world, self.body, layout)
+        self.gripper = Gripper.from_robot_json(world, self.body, layout, pad_friction=scene.finger_pad_friction)
         self.cameras = CameraRig.from_scene(world, scene, self.body, world.link_index(self.body, layout["camera_optical_link"]))
         self.home_quat_xyzw = (Rotation.from_euler("z", cfg.home_tcp_yaw_rad) * Rotation.from_euler("x", np.pi)).as_quat()
         home_q = self.arm.inverse(cfg.home_tcp_xyz_m, self.home_quat_xyzw, _HOME_SEED_Q)

@@ -67,6 +67,7 @@ class World:
         robot_base_xyz_m: world position of the robot base frame's origin.
         spawn_center_xy_m: centre of the object spawn region, robot base frame (x, y).
         spawn_half_extent_m: half sizes (x, y) of the spawn region, robot base frame.
+        table_friction: Coulomb friction coefficient of the table top (:meth:`add_table`).
         robot_base_yaw_rad: rotation of the robot base frame about world z.
         time_step_s: physics time step.
         gravity_m_s2: magnitude of gravity along world -z.
@@ -82,6 +83,7 @@ class World:
         robot_base_xyz_m: Sequence[float],
         spawn_center_xy_m: Sequence[float],
         spawn_half_extent_m: Sequence[float],
+        table_friction: float,
         robot_base_yaw_rad: float = 0.0,
         time_step_s: float = DEFAULT_TIME_STEP_S,
         gravity_m_s2: float = GRAVITY_M_S2,
@@ -92,6 +94,7 @@ class World:
         self.spawn_center_xy_m = (float(spawn_center_xy_m[0]), float(spawn_center_xy_m[1]))
         self.spawn_half_extent_m = (float(spawn_half_extent_m[0]), float(spawn_half_extent_m[1]))
         self.robot_base_yaw_rad = float(robot_base_yaw_rad)
+        self.table_friction = float(table_friction)
         self.time_step_s = float(time_step_s)
         self.table_id: int | None = None
         self.robot_id: int | None = None
@@ -119,6 +122,7 @@ class World:
             robot_base_xyz_m=scene.robot_base_xyz_m,
             spawn_center_xy_m=scene.spawn_center_xy_m,
             spawn_half_extent_m=scene.spawn_half_extent_m,
+            table_friction=scene.table_friction,
         )
 
     @classmethod
@@ -190,14 +194,14 @@ class World:
     def add_table(
         self,
         *,
-        lateral_friction: float = 1.0,
+        lateral_friction: float | None = None,
         center_xy_m: Sequence[float] | None = None,
         rgba: Sequence[float] = (0.55, 0.45, 0.35, 1.0),
     ) -> int:
         """Add the static table (a box) whose top lies at ``table_top_z_m``; return its body id.
 
         Args:
-            lateral_friction: Coulomb friction coefficient of the table top.
+            lateral_friction: Coulomb friction coefficient of the table top (default: the world's ``table_friction``).
             center_xy_m: world (x, y) of the table centre. Default: midway between the robot
                 base and the spawn centre, so both stand on the table.
             rgba: colour, 0-1.
@@ -220,7 +224,8 @@ class World:
             basePosition=center,
             physicsClientId=cid,
         )
-        p.changeDynamics(self.table_id, -1, lateralFriction=float(lateral_friction), physicsClientId=cid)
+        friction = self.table_friction if lateral_friction is None else lateral_friction
+        p.changeDynamics(self.table_id, -1, lateralFriction=float(friction), physicsClientId=cid)
         if self.robot_id is not None:
             self._ignore_table_for_robot_base(self.robot_id)
         return self.table_id
