@@ -154,10 +154,12 @@ def test_restore_refuses_a_clone_or_an_archive_of_another_state_in_one_line(chec
     with pytest.raises(CarryError, match="another state"):
         pack(clone, carry, here / "results" / "paper-budget" / "runs")
 
-    # A new clone with other params than the carried run's.
+    # A new clone with other params than the carried run's: refused, naming them.
     shutil.rmtree(clone)
-    other = new_clone(checkout, here / "runs", "\n# seed changed\n")
-    with pytest.raises(CarryError, match="other params"):
+    other = new_clone(checkout, here / "runs")
+    text = (other / "params.yaml").read_text()
+    (other / "params.yaml").write_text(text.replace("\nseed: 1 ", "\nseed: 2 ", 1).replace("gamma: 0.99", "gamma: 0.95", 1))
+    with pytest.raises(CarryError, match=r"other params than runs/\S+ now has \(sac.gamma, seed\)"):
         restore(other, carry, fresh=True)
     shutil.rmtree(other)
     # A new clone whose copies of the mirror differ from those the carried run's finished stages used.
@@ -179,6 +181,52 @@ def test_restore_refuses_a_clone_or_an_archive_of_another_state_in_one_line(chec
     assert main([*args, "restore", NAME, "--fresh"]) == 2
     assert "sha256" in capsys.readouterr().err
     assert not (broken / "dvc.lock").exists()
+
+
+def test_a_run_carried_from_a_checkout_at_another_path_continues_with_its_own_mirror_urls(checkout, tmp_path):
+    """clone-run points a new clone's assets.*_base_url at the mirror beside its checkout. Regression: restore
+    compared params.yaml byte for byte, so a run packed in /a/main could not continue in /b/main ("started with
+    other params")."""
+    clone = new_clone(checkout, tmp_path / "a" / "runs")
+    expected = train_until_stopped(clone, 800)
+    carry = tmp_path / "a" / "results" / "paper-budget" / "unfinished"
+    pack(clone, carry, tmp_path / "a" / "results" / "paper-budget" / "runs")
+    there = tmp_path / "b dir"
+    shutil.copytree(carry, there / "results" / "paper-budget" / "unfinished")
+    fresh = new_clone(checkout, there / "runs")
+    text = (fresh / "params.yaml").read_text()
+    moved = text.replace("ycb_base_url: ", "ycb_base_url: file:///b/shared/assets/ycb #", 1)
+    assert moved != text
+    (fresh / "params.yaml").write_text(moved)
+    assert restore(fresh, there / "results" / "paper-budget" / "unfinished", fresh=True) is not None
+    # The carried params, as the carried dvc.lock records them.
+    assert (fresh / "params.yaml").read_bytes() == expected["params.yaml"]
+
+
+def test_pack_all_packs_each_clone_of_its_budget_and_says_which_it_could_not(checkout, tmp_path, capsys):
+    """The short and the paper grid share runs/. Regressions: ``pack`` without names packed a short run into the
+    paper grid's folder (where its own grid's restore never looks); and one clone refused (running) stopped the
+    pack of every clone after it."""
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    clone = new_clone(checkout, runs)
+    train_until_stopped(clone, 400)
+    for name, budget in (("a-running", "paper"), ("b-short", "short"), ("c-stopped", "paper")):
+        shutil.copytree(clone, runs / name)
+        (runs / name / ".git" / "dqpipe-budget").write_text(budget + "\n")
+        shutil.copy(runs / f"{NAME}.log", runs / f"{name}.log")
+    shutil.rmtree(clone)
+    args = ["--runs-dir", str(runs), "--results-root", str(results)]
+    with open(runs / "a-running.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert main([*args, "pack"]) == 2
+    captured = capsys.readouterr()
+    assert captured.err.count("\n") == 1 and "a-running" in captured.err and "grid-stop" in captured.err
+    carry = results / "paper-budget" / "unfinished"
+    assert sorted(p.name for p in carry.iterdir()) == ["c-stopped.json", "c-stopped.tar.xz"]
+    assert main([*args, "pack", "b-short"]) == 2
+    assert "runs/b-short is a short run: pack it with --budget short" in capsys.readouterr().err
+    assert main([*args, "--budget", "short", "pack", "b-short"]) == 0
+    assert (results / "short-budget" / "unfinished" / "b-short.tar.xz").exists()
 
 
 def test_pack_refuses_a_running_a_finished_and_a_not_started_run(checkout, tmp_path, capsys):

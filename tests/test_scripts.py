@@ -173,6 +173,78 @@ def test_a_clone_refused_for_a_bad_override_is_not_taken_for_a_made_one_next_tim
     assert not (repo / "runs" / "dq-x").exists() and not (repo / "runs" / "dq-x.partial").exists()
 
 
+@pytest.mark.parametrize("where", [".", "results"])
+def test_exp_export_writes_an_experiment_as_a_run_folder_from_any_folder_of_the_checkout(tmp_path, where):
+    """An experiment's commit (as `dvc exp pull` brings it: a ref under refs/exps/) becomes OUT/NAME with its
+    metrics/, params.yaml, baseline revision and origin. Regression: from a subfolder, git archive took its paths
+    from there ("pathspec 'metrics' did not match") and left OUT/NAME.partial behind."""
+    repo = tmp_path / "repo"
+    shutil.copytree(ROOT / "scripts", repo / "scripts")
+    (repo / "results").mkdir()
+
+    def git(*args):
+        return subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *args], cwd=repo, check=True,
+                              capture_output=True, text=True).stdout.strip()
+
+    git("init", "-q")
+    (repo / "params.yaml").write_text("seed: 1\n")
+    git("add", "-A")
+    git("commit", "-qm", "baseline")
+    baseline = git("rev-parse", "HEAD")
+    (repo / "metrics").mkdir()
+    (repo / "metrics" / "eval.json").write_text('{"episodes": 50}\n')
+    git("add", "-A")
+    git("commit", "-qm", "the experiment")
+    git("update-ref", "refs/exps/ab/cdef0123/dq-x", "HEAD")
+    git("reset", "-q", "--hard", baseline)
+    result = subprocess.run([str(repo / "scripts" / "exp-export"), "out", "dq-x"], cwd=repo / where,
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    run = repo / where / "out" / "dq-x"
+    assert (run / "metrics" / "eval.json").read_text() == '{"episodes": 50}\n'
+    assert (run / "params.yaml").read_text() == "seed: 1\n"
+    assert (run / "git-revision").read_text().strip() == baseline
+    assert not list((repo / where / "out").glob("*.partial"))
+
+
+def test_grid_stop_also_stops_the_stage_a_run_starts_after_its_signal(tmp_path):
+    """A stage that ends its last steps after the SIGTERM exits 0, and its ``dvc repro`` starts the next stage.
+    Regression: grid-stop signalled only the stages it found at first, said every stage had stopped, and the next
+    stage ran to its end (the carry that followed refused the run as running)."""
+    import time
+
+    repo = tmp_path / "repo"
+    shutil.copytree(ROOT / "scripts", repo / "scripts")
+    clone = repo / "runs" / "dq-x"
+    (clone / "stages").mkdir(parents=True)
+    (clone / "stages" / "pretrain.py").write_text(  # finishes its last steps whatever the signal
+        "import signal, time\nsignal.signal(signal.SIGTERM, lambda *a: None)\nopen('started', 'w').close()\n"
+        "time.sleep(2)\n")
+    (clone / "stages" / "finetune.py").write_text(
+        "import signal, sys, time\nsignal.signal(signal.SIGTERM, lambda *a: sys.exit(3))\ntime.sleep(60)\n"
+        "open('finetune-finished', 'w').close()\n")
+    (clone / "fake").mkdir()
+    (clone / "fake" / "dvc").write_text(  # as `dvc repro` runs the stages: the next one when one exits 0
+        "import subprocess, sys\n"
+        "for stage in ('pretrain', 'finetune'):\n"
+        "    code = subprocess.call([sys.executable, f'stages/{stage}.py'])\n"
+        "    open(f'{stage}-exit', 'w').write(str(code))\n"
+        "    if code:\n        sys.exit(code)\n")
+    driver = subprocess.Popen([sys.executable, "fake/dvc", "repro"], cwd=clone)
+    try:
+        deadline = time.monotonic() + 30
+        while not (clone / "started").exists():
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+        stop = subprocess.run([str(repo / "scripts" / "grid-stop")], capture_output=True, text=True, timeout=120)
+        assert stop.returncode == 0 and "every stage stopped with its checkpoint" in stop.stdout, stop.stdout + stop.stderr
+        assert driver.poll() is not None  # nothing of the run is left
+        assert (clone / "pretrain-exit").read_text() == "0" and (clone / "finetune-exit").read_text() == "3"
+        assert not (clone / "finetune-finished").exists()
+    finally:
+        driver.kill()
+
+
 def test_grid_stop_stops_only_the_stages_of_its_own_checkout(tmp_path):
     """Regression: ``scripts/grid-stop`` sent SIGTERM to every ``python stages/...`` on the machine (a test's
     pipeline, another checkout's grid), not only to the stages of its checkout's runs/ clones."""

@@ -49,6 +49,10 @@ from dqpipe.progress import latest_work_dir, run_progress
 
 # In the clone's .git: never a file of the work tree, so never in the archive nor in the run's DVC experiment.
 MARKER = ".git/dqpipe-carried"
+BUDGET_MARKER = ".git/dqpipe-budget"
+"""The budget (short | paper) scripts/clone-run made the clone for: the grids of both budgets share runs/."""
+MIRROR_KEYS = ("ycb_base_url", "robotiq_base_url")
+"""The ``assets`` params that name where the mirror lies on one machine: not part of what a run is."""
 # The fetch stage's outputs are byte copies of the asset mirror, which scripts/clone-run copies from the checkout;
 # DVC's cache and tmp are rebuilt (restore commits the finished stages' outputs again). The other asset outputs are
 # carried: convert before commit 918cf77 (the paper grid's pin among them) wrote its timings into objects.json, so
@@ -297,9 +301,10 @@ def restore(clone: Path, out_dir: Path, fresh: bool) -> dict | None:
         params_member = next((m for m in members if m.name == "clone/params.yaml"), None)
         if params_member is None:
             raise CarryError(f"{where} holds no clone/params.yaml: not made by `python -m dqpipe.carry pack`")
-        if tar.extractfile(params_member).read() != (clone / "params.yaml").read_bytes():
-            raise CarryError(f"{where} was started with other params than runs/{name} now has: run it with the "
-                             "command in its log (log/ in the archive), or delete the carried files")
+        differing = _params_differing(tar.extractfile(params_member).read(), (clone / "params.yaml").read_bytes())
+        if differing:
+            raise CarryError(f"{where} was started with other params than runs/{name} now has ({', '.join(differing)}): "
+                             "run it with the command in its log (log/ in the archive), or delete the carried files")
         clone_members = [m for m in members if m.name.startswith("clone/")]
         for member in clone_members:
             member.name = member.name.removeprefix("clone/")
@@ -311,6 +316,36 @@ def restore(clone: Path, out_dir: Path, fresh: bool) -> dict | None:
         log.write(log_text)
     (clone / MARKER).write_text(manifest["sha256"] + "\n")
     return manifest
+
+
+def _params_differing(carried: bytes, new: bytes) -> list[str]:
+    """The dotted params in which two params.yaml texts differ, but for where the mirror lies (:data:`MIRROR_KEYS`):
+    a run packed in one checkout continues in a clone of another path, whose clone-run points at its own mirror.
+    (The carried params.yaml is restored over the new one, as the carried dvc.lock records it.)"""
+    import yaml
+
+    def flat(text: bytes) -> dict:
+        out: dict = {}
+
+        def walk(node, prefix):
+            if isinstance(node, dict):
+                for key, value in node.items():
+                    walk(value, f"{prefix}{key}.")
+            else:
+                out[prefix[:-1]] = node
+        walk(yaml.safe_load(text) or {}, "")
+        for key in MIRROR_KEYS:
+            out.pop(f"assets.{key}", None)
+        return out
+
+    a, b = flat(carried), flat(new)
+    return sorted(key for key in a.keys() | b.keys() if a.get(key, "<missing>") != b.get(key, "<missing>"))
+
+
+def clone_budget(clone: Path) -> str | None:
+    """The budget scripts/clone-run made ``clone`` for (None: a clone made before it said so)."""
+    marker = Path(clone) / BUDGET_MARKER
+    return marker.read_text().strip() if marker.exists() else None
 
 
 def finish(name: str, out_dir: Path) -> list[Path]:
@@ -343,16 +378,32 @@ def main(argv: list[str] | None = None) -> int:
                       sorted(d for d in args.runs_dir.glob("*/") if (d / ".git").exists()))
             if not clones:
                 raise CarryError(f"no run clones in {args.runs_dir}/: nothing to pack")
+            refused = 0
             for clone in clones:
                 try:
+                    budget = clone_budget(clone)
+                    if budget not in (None, args.budget):
+                        # The short and the paper grid share runs/: a clone of the other is packed by its own budget.
+                        if not args.names:
+                            continue
+                        raise CarryError(f"runs/{clone.name} is a {budget} run: pack it with --budget {budget}")
                     manifest = pack(clone, out_dir, results_runs)
                 except NothingToCarry:
                     if args.names:
                         raise
                     continue
+                except CarryError as exc:
+                    if args.names:
+                        raise
+                    # One clone refused (running, say) leaves the others to pack: each said, then exit 2.
+                    print(f"error: {exc}", file=sys.stderr)
+                    refused += 1
+                    continue
                 print(f"carry: {manifest['state']} -> {out_dir}/{manifest['name']}.tar.xz "
                       f"({manifest['archive_bytes'] / 2**20:.1f} MiB of {manifest['bytes'] / 2**20:.0f}): "
                       f"commit it with git add {out_dir}/{manifest['name']}.*")
+            if refused:
+                return 2
         elif args.command == "restore":
             manifest = restore(args.runs_dir / args.name, out_dir, args.fresh)
             if manifest is not None:
