@@ -174,3 +174,19 @@ def test_nothing_to_apply_is_a_usage_error(params_copy, capsys):
     assert "applied" not in captured.out
     assert captured.err.count("\n") == 1 and "name a profile" in captured.err and "--set KEY=VALUE" in captured.err
     assert params_copy.read_text() == original
+
+
+@pytest.mark.parametrize("assignment, expected", [("objects.held_out=[]", []),
+                                                  ("objects.held_out=[024_bowl]", ["024_bowl"])])
+def test_a_set_into_a_params_file_dvc_rewrote_keeps_it_valid_yaml(params_copy, capsys, assignment, expected):
+    """`dvc exp run -S` rewrites params.yaml with its lists indented 2. Regression: replacing a list there lost a line
+    break ("convert: decomposition: vhacd"), and the validity check died in a ScannerError traceback."""
+    text = params_copy.read_text()
+    dvc_layout = text.replace("\n    - ", "\n  - ")
+    assert dvc_layout != text
+    params_copy.write_text(dvc_layout)
+    assert main(["--params", str(params_copy), "--set", assignment]) == 0, capsys.readouterr().err
+    edited = params_copy.read_text()
+    assert load_params(params_copy).objects.held_out == tuple(expected)
+    assert "# never trained on; evaluated separately" in edited  # comments kept
+    assert yaml.safe_load(edited)["convert"] == yaml.safe_load(text)["convert"]

@@ -275,3 +275,15 @@ def test_grid_stop_stops_only_the_stages_of_its_own_checkout(tmp_path):
     finally:
         for process in processes.values():
             process.kill()
+
+
+@pytest.mark.parametrize("script", ["paper-grid", "short-ablation", "grid-run"])
+def test_a_grid_script_given_an_argument_it_does_not_take_prints_its_usage_and_starts_nothing(tmp_path, script):
+    """Regression: ``scripts/short-ablation --help`` (settings come through the environment) started the whole
+    ablation grid; ``grid-run --help`` read its list from stdin and wrote runs/.log."""
+    repo = tmp_path / "repo"
+    shutil.copytree(ROOT / "scripts", repo / "scripts")
+    result = subprocess.run([str(repo / "scripts" / script), "--help"], capture_output=True, text=True, timeout=30,
+                            stdin=subprocess.DEVNULL, cwd=repo)
+    assert result.returncode == 2 and result.stderr.startswith("usage: ") and result.stderr.count("\n") == 1
+    assert not (repo / "runs").exists()

@@ -108,7 +108,10 @@ def apply_profile(profile_path: Path | None | list[Path], params_path: Path, ass
     round_trip.preserve_quotes = True
     round_trip.indent(mapping=2, sequence=4, offset=2)
     try:
-        document = round_trip.load(params_path.read_text())
+        # Once through the editor unchanged first: a file DVC rewrote (`dvc exp run -S`: lists indented 2) comes
+        # back in this layout, where the edits below keep the text valid. (Regression: replacing a list in DVC's
+        # layout lost a line break, "convert: decomposition: vhacd", and the check below failed in a traceback.)
+        document = round_trip.load(_dumped(round_trip, round_trip.load(params_path.read_text())))
     except RoundTripError as exc:  # YAML 1.1 (the stages) and 1.2 (this editor) differ in a few corners
         raise ConfigError(f"{params_path}{yaml_line(exc)} is YAML 1.1 but not 1.2, which this editor keeps comments with: "
                           "fix that line") from None
@@ -116,11 +119,20 @@ def apply_profile(profile_path: Path | None | list[Path], params_path: Path, ass
         merge_overrides(document, overrides, source=str(path))
     for assignment in assignments:
         merge_overrides(document, parse_assignment(assignment), source=SET)
+    text = _dumped(round_trip, document)
+    try:
+        merged = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"the edited {params_path} would not be valid YAML{yaml_line(exc)} (the comment-keeping editor "
+                          f"tripped on its layout): {params_path} is unchanged; edit the value there by hand") from None
+    params_from_dict(merged)  # the merged params must still be valid
+    write_text_atomic(params_path, text)
+
+
+def _dumped(round_trip: YAML, document) -> str:
     buffer = io.StringIO()
     round_trip.dump(document, buffer)
-    text = buffer.getvalue()
-    params_from_dict(yaml.safe_load(text))  # the merged params must still be valid
-    write_text_atomic(params_path, text)
+    return buffer.getvalue()
 
 
 def params_with(params_path: Path, assignments: list[str] = ()) -> Params:
