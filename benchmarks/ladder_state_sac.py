@@ -32,6 +32,7 @@ from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 from dqpipe.cli import add_scene_options, check_output_file, exit_status  # noqa: E402
 from dqpipe.env import ReachEnv  # noqa: E402
 from dqpipe.evaluate import run_episodes, summarize_reach  # noqa: E402
+from dqpipe.io import write_text_atomic  # noqa: E402
 from dqpipe.profile import params_with  # noqa: E402
 from dqpipe.task import (  # noqa: E402
     CONTINUOUS, NEAR_TARGET_JUMP_RAD, episode_list, target_switch_margin, tcp_yaw, turned_to_switch_margin)
@@ -160,6 +161,19 @@ def validate(model, env, specs, step, near_jump=None) -> dict:
     return result
 
 
+def entropy_coefficient(text: str) -> str:
+    """``--ent-coef``: ``auto``, ``auto_<α>`` or ``<α>``, α a positive number (SB3 parsed it only at the model's
+    construction, in a ValueError traceback)."""
+    value = text.removeprefix("auto_") if text != "auto" else "1"
+    try:
+        ok = float(value) > 0
+    except ValueError:
+        ok = False
+    if not ok:
+        raise argparse.ArgumentTypeError(f"{text!r}: give auto, auto_<initial α> or α, with α a positive number")
+    return text
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--steps", type=int, default=16000)
@@ -175,7 +189,8 @@ def main() -> None:
                         help="the target as the cameras show it, up to the footprint's symmetry, instead of its pose")
     parser.add_argument("--near-jump", action="store_true",
                         help="validate also on the n-fold episodes turned to within 0.1 rad of a jump of the home target")
-    parser.add_argument("--ent-coef", default="auto", help="SB3's ent_coef: auto (initial α 1) or auto_<initial α>")
+    parser.add_argument("--ent-coef", default="auto", type=entropy_coefficient,
+                        help="SB3's ent_coef: auto (initial α 1), auto_<initial α> or a fixed α")
     parser.add_argument("--action-space", default=None, help="env.action_space override (pose | position)")
     parser.add_argument("--out", default=None)
     parser.add_argument("--save", default=None, help="save the trained model here")
@@ -184,6 +199,7 @@ def main() -> None:
     if args.relative and args.footprint:
         parser.error("--relative and --footprint are two states: give one")
     check_output_file(args.out)
+    check_output_file(args.save, "--save")  # before the run: a bad path lost the run (and --out) to a traceback
     torch.set_num_threads(1)
     params = params_with(args.params, args.assignments)
     params = dataclasses.replace(params, reward_form=args.reward_form)
@@ -211,8 +227,6 @@ def main() -> None:
         prefill_with_oracle(model, env, args.oracle_warmup, args.warmup_noise, args.seed)
         model.learning_starts = 0
     model.learn(args.steps - args.oracle_warmup, callback=ladder)
-    if args.save:
-        model.save(args.save)
     errors = np.asarray(ladder.goal_errors_m)
     final = ladder.validation[-1]
     result = {
@@ -231,8 +245,9 @@ def main() -> None:
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:
-        with open(args.out, "w") as handle:
-            handle.write(text + "\n")
+        write_text_atomic(args.out, text + "\n")
+    if args.save:  # after the result: a model that cannot be saved loses nothing else
+        model.save(args.save)
 
 
 if __name__ == "__main__":

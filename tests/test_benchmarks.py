@@ -124,6 +124,20 @@ def test_a_benchmark_refuses_an_out_file_it_could_not_write_before_it_runs(bench
         assert line.startswith(f"error: --out {out}") and message in line, line
 
 
+@pytest.mark.parametrize("arguments, message", [
+    (["--save", "{tmp}/missing/model.zip"], "error: --save {tmp}/missing/model.zip: the folder {tmp}/missing does not exist"),
+    (["--ent-coef", "bogus"], "argument --ent-coef: 'bogus': give auto, auto_<initial α> or α"),
+])
+def test_the_state_ladder_refuses_a_bad_save_path_or_entropy_coefficient_before_it_runs(arguments, message, tmp_path):
+    """Regressions: ``--save`` was first tried after the training (a NotADirectoryError traceback, and the --out JSON,
+    written after it, lost); ``--ent-coef bogus`` reached SB3's float() in a ValueError traceback."""
+    arguments = [a.format(tmp=tmp_path) for a in arguments]
+    result = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "ladder_state_sac.py"), *arguments],
+                            capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    assert message.format(tmp=tmp_path) in result.stderr
+
+
 @pytest.mark.parametrize("command", [["euler_seam.py", "--episodes", "0", "--runs"], ["target_switch.py"],
                                      ["grasp_falls.py"]])
 def test_a_benchmark_of_run_folders_refuses_a_folder_that_is_no_finished_run(command, tmp_path):

@@ -51,3 +51,17 @@ def test_a_kill_at_any_point_of_a_folder_swap_leaves_the_last_complete_folder(tm
         (staging / "step").write_text("2")
     assert (completed_dir(target) / "step").read_text() == "2"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint"]
+
+
+@pytest.mark.parametrize("name", [".", "..", "/"])
+def test_a_folder_with_no_name_of_its_own_is_refused_before_anything_is_written(tmp_path, monkeypatch, name):
+    """Regression: ``atomic_dir(".")`` (e.g. ``stages/report.py --out-dir .``) did the work, then failed in the swap
+    (an empty name), lost the result and left its temporary folder beside the user's files."""
+    from dqpipe.errors import DqpipeError
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "keep.txt").write_text("mine")
+    with pytest.raises(DqpipeError, match="not a folder of its own"):
+        with atomic_dir(name):
+            raise AssertionError("the body must not run")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.txt"]

@@ -52,6 +52,26 @@ def test_an_oversized_gif_drops_frames_until_it_fits(short_episode_params, scene
 def test_bad_model_arguments_get_one_line_with_the_fix(short_episode_params, scene_assets, tmp_path, capsys):
     assert main(["--model", "dq", "--out", str(tmp_path)]) == 2
     assert "must be LABEL=PATH" in capsys.readouterr().err
+    (tmp_path / "a-file").write_text("")  # regression: a FileExistsError traceback
+    assert main(["--model", "dq=x.zip", "--out", str(tmp_path / "a-file")]) == 2
+    assert "is a file: give a folder" in capsys.readouterr().err
     with pytest.raises(ConfigError, match="not found: run `dvc repro finetune`"):
         render_videos(short_episode_params, {"dq": tmp_path / "missing.zip"}, tmp_path, scene_dir=scene_assets.scene_dir,
                       objects_manifest=scene_assets.objects_manifest)
+
+
+def test_a_gif_that_fails_to_write_leaves_no_temporary_file(tmp_path, monkeypatch):
+    """Regression: the GIF was saved to a fixed ``<name>.gif.tmp`` beside it, which an error or a kill left behind."""
+    import numpy as np
+    from PIL import Image
+
+    from dqpipe.video import write_gif
+
+    def fail(self, fp, *args, **kwargs):
+        fp.write(b"GIF89a half")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Image.Image, "save", fail)
+    with pytest.raises(KeyboardInterrupt):
+        write_gif([np.zeros((8, 8, 3), np.uint8)] * 2, tmp_path / "ep0.gif", max_bytes=1 << 20)
+    assert list(tmp_path.iterdir()) == []

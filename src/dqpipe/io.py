@@ -10,6 +10,8 @@ import tempfile
 from pathlib import Path
 from typing import Iterator
 
+from dqpipe.errors import DqpipeError
+
 
 def _umask() -> int:
     mask = os.umask(0)
@@ -50,18 +52,23 @@ def write_json_atomic(path: str | Path, data) -> None:
 def atomic_dir(path: str | Path) -> Iterator[Path]:
     """Yield an empty temporary folder; on success it replaces ``path``, on error it is removed.
 
-    The old ``path`` (if any) survives until the new one is complete.
+    The old ``path`` (if any) survives until the new one is complete. A ``path`` with no name of its own (``.``,
+    ``..``, ``/``) is refused before anything is written (regression: ``.`` failed only after the work, in the swap,
+    and left its temporary folder).
     """
     path = Path(path)
+    if path.name in ("", ".", ".."):
+        raise DqpipeError(f"output folder {str(path)!r} is not a folder of its own (it would be replaced whole): "
+                          "give a named folder, e.g. reports/")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     tmp.chmod(0o777 & ~_umask())  # mkdtemp makes 0700; the output should look like any folder
     try:
         yield tmp
+        _swap_into(tmp, path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    _swap_into(tmp, path)
 
 
 def remove_unfinished_dirs(path: str | Path) -> None:

@@ -14,6 +14,7 @@ with every other frame (then smaller images) until it fits, so that it can be co
 from __future__ import annotations
 
 import argparse
+import io
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -23,6 +24,7 @@ import numpy as np
 from dqpipe.cli import exit_status
 from dqpipe.config import Params, load_params
 from dqpipe.errors import ConfigError
+from dqpipe.io import write_bytes_atomic
 from dqpipe.task import EpisodeSpec
 
 VIEWS = ("front", "wrist")
@@ -73,12 +75,13 @@ def write_gif(frames: Sequence[np.ndarray], path: Path, max_bytes: int) -> dict:
         if scale < 1.0:
             size = (int(images[0].width * scale), int(images[0].height * scale))
             images = [im.resize(size, Image.Resampling.BILINEAR) for im in images]
-        tmp = path.with_name(path.name + ".tmp")
-        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], optimize=True, loop=0,
+        # In memory, then written whole (regression: a fixed <name>.gif.tmp beside it, left by an error or a kill).
+        buffer = io.BytesIO()
+        images[0].save(buffer, format="GIF", save_all=True, append_images=images[1:], optimize=True, loop=0,
                        duration=int(1000 * FRAME_SECONDS * keep))
-        size_bytes = tmp.stat().st_size
+        size_bytes = buffer.getbuffer().nbytes
         if size_bytes <= max_bytes or (keep >= 4 and scale <= 0.25):
-            tmp.replace(path)
+            write_bytes_atomic(path, buffer.getvalue())
             return {"path": str(path), "bytes": size_bytes, "frames": len(images), "frame_step": keep,
                     "scale": scale, "width": images[0].width, "height": images[0].height}
         if keep < 4:
@@ -151,6 +154,8 @@ def main(argv: list[str] | None = None) -> int:
     def run() -> None:
         if args.episodes < 1 or args.resolution < 16:
             raise ConfigError("--episodes must be >= 1 and --resolution >= 16")
+        if args.out.exists() and not args.out.is_dir():  # was a FileExistsError traceback, after loading the models
+            raise ConfigError(f"--out {args.out} is a file: give a folder for the GIFs")
         models = _parse_models(args.model)
         written = render_videos(load_params(args.params), models, args.out,
                                 scene_dir=args.scene_dir, objects_manifest=args.objects_manifest,
