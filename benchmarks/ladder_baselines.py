@@ -22,6 +22,7 @@ from dqpipe.cli import add_scene_options, check_output_file, exit_status
 from dqpipe.env import ReachEnv
 from dqpipe.evaluate import (blind_fixed_pose, do_nothing_policy, evaluation_episodes, fixed_pose_policy, oracle_policy,
                              run_episodes)
+from dqpipe.io import write_text_atomic
 from dqpipe.profile import params_with
 from dqpipe.stats import summarize_reach
 
@@ -61,7 +62,7 @@ def main() -> None:
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:
-        args.out.write_text(text + "\n")
+        write_text_atomic(args.out, text + "\n")  # a kill mid-write leaves the old file or none, never half
 
 
 if __name__ == "__main__":

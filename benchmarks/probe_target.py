@@ -42,6 +42,7 @@ or where its head puts the target (perception).
 
 import argparse
 import dataclasses
+import io
 import json
 import time
 from pathlib import Path
@@ -63,6 +64,7 @@ from dqpipe.learn.policy import (
     random_shift,
 )
 from dqpipe.learn.snapshots import SnapshotPoses, collect_snapshots
+from dqpipe.io import write_bytes_atomic
 from dqpipe.profile import params_with
 from dqpipe.sim.cameras import CAMERA_NAMES
 from dqpipe.task import (
@@ -315,8 +317,11 @@ def main() -> None:
                        np.random.default_rng([args.seed, 12]),
                        agent=agent if args.rollouts == "agent" else None, yaw_offset_rad=args.yaw_offset)
         if args.frames_cache and agent is None:
-            np.savez(args.frames_cache, collection=np.array(collection),
+            # Written whole: a kill mid-write would leave a cache the next run reads as frames.
+            buffer = io.BytesIO()
+            np.savez(buffer, collection=np.array(collection),
                      **{f"{split}/{k}": v for split, data in (("train", train), ("test", test)) for k, v in data.items()})
+            write_bytes_atomic(args.frames_cache, buffer.getvalue())
     collect_s = time.perf_counter() - started
     max_steps = env.cfg.max_steps
     symmetries = [env.catalogue[object_id].symmetry for object_id in ids]
