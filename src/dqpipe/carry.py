@@ -324,19 +324,12 @@ def _params_differing(carried: bytes, new: bytes) -> list[str]:
     (The carried params.yaml is restored over the new one, as the carried dvc.lock records it.)"""
     import yaml
 
-    def flat(text: bytes) -> dict:
-        out: dict = {}
+    from dqpipe.report.configurations import flatten_params
 
-        def walk(node, prefix):
-            if isinstance(node, dict):
-                for key, value in node.items():
-                    walk(value, f"{prefix}{key}.")
-            else:
-                out[prefix[:-1]] = node
-        walk(yaml.safe_load(text) or {}, "")
-        for key in MIRROR_KEYS:
-            out.pop(f"assets.{key}", None)
-        return out
+    mirror = {f"assets.{key}" for key in MIRROR_KEYS}
+
+    def flat(text: bytes) -> dict:
+        return {key: value for key, value in flatten_params(yaml.safe_load(text) or {}).items() if key not in mirror}
 
     a, b = flat(carried), flat(new)
     return sorted(key for key in a.keys() | b.keys() if a.get(key, "<missing>") != b.get(key, "<missing>"))

@@ -505,7 +505,8 @@ def _check_objects(objects: ObjectsParams, assets: AssetsParams) -> None:
     if assets.objects != ("all",):
         validate_object_ids(assets.objects, where="assets.objects")
     validate_object_ids(objects.all_ids(), where="objects")
-    unprepared = [object_id for object_id in objects.all_ids() if object_id not in assets.object_ids()]
+    prepared = assets.object_ids()
+    unprepared = [object_id for object_id in objects.all_ids() if object_id not in prepared]
     if unprepared:
         raise ConfigError(f"objects names {', '.join(unprepared)}, which assets.objects={list(assets.objects)!r} leaves out "
                           "(no stage fetches or converts it): add it to assets.objects, or set assets.objects: all")

@@ -42,6 +42,8 @@ def policy_sections(section: Mapping | None) -> dict[str, Mapping]:
     found = {"agent": section, "oracle": section.get("oracle"),
              **(section.get("baselines") or {}), **(section.get("ablation") or {})}
     return {name: found[name] for name in POLICY_LABELS if found.get(name)}
+
+
 def episode_count(part: Mapping) -> int:
     """The episodes a summary of ``eval.json`` stands on: its ``episodes`` (the top level, each object), else its
     reach error's ``n`` (the held-out and oracle sections, which hold no count of their own); 0 if neither.
