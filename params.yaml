@@ -12,7 +12,7 @@ assets:
   # Upstream sites; point them at an offline mirror with file:// URLs (see README).
   ycb_base_url: http://ycb-benchmarks.s3-website-us-east-1.amazonaws.com/data
   robotiq_base_url: https://github.com/ros-industrial-attic/robotiq/archive
-  robotiq_commit: 45196f6558fe8ba9d89bc8a105396c68c3e7e892
+  robotiq_commit: 45196f6558fe8ba9d89bc8a105396c68c3e7e892   # a full sha: a branch or tag would move
   timeout_s: 60.0
   # The YCB objects fetched, converted and checked in the scene: all (dqpipe/assets/ycb_objects.csv) or a list.
   # objects: below chooses among them, so changing the training subset re-runs no pre-training.

@@ -8,7 +8,8 @@ Two downloads, both through :func:`urllib.request.urlopen`, so an ``http(s)://``
 - The Robotiq 3F description at a pinned commit, ``{robotiq_base_url}/{commit}.tar.gz``, becomes
   ``{robotiq_out}/robotiq-{commit}/...`` (the archive's top folder, as GitHub names it).
 
-Each output folder also gets ``manifest.json``: the source URL, size and sha256 of every archive.
+Each output folder also gets ``manifest.json``: the size and sha256 of every archive (not its URL, so the
+same archives from a mirror at another path make the same output).
 
 Nothing half-done is ever left as an output: every archive is streamed to a temporary file,
 extracted into a temporary folder, verified, and only then is the whole output folder renamed
@@ -42,7 +43,7 @@ MANIFEST_NAME = "manifest.json"
 OUT_DIR_MODE = 0o755  # atomic_dir's mkdtemp makes 0700 folders; outputs are readable like any extracted one
 YCB_KEEP = ("textured.obj", "textured.mtl")  # plus the texture(s) the mtl names
 ROBOTIQ_PACKAGE = "robotiq_3f_gripper_visualization"
-_COMMIT_RE = re.compile(r"[0-9A-Za-z][0-9A-Za-z._-]*")
+_COMMIT_RE = re.compile(r"[0-9a-f]{40}")  # a full sha: a branch or tag name moves, and the assets with it
 _MIRROR_HINT = (
     "check the network, or use an offline mirror: set assets.{key} to a file:// URL, "
     "e.g. `dvc exp run -S assets.{key}=file:///path/to/mirror/{what}`"
@@ -68,7 +69,7 @@ def _check_base_url(base_url: str, key: str) -> str:
 
 
 def _check_commit(commit: str) -> str:
-    # The commit becomes a file and folder name: keep it to characters git refs use.
+    # Also the archive's file and folder name, so nothing but hex digits reaches a path.
     if not _COMMIT_RE.fullmatch(commit):
         raise ConfigError(
             f"assets.robotiq_commit={commit!r} is not a commit id: use the 40-hex-digit sha, "
