@@ -257,7 +257,8 @@ def test_aggregate_over_two_rewards_and_three_seeds(tmp_path):
     # euler angle 1.2/1.5/1.5 -> mean 1.4; grasp dq 0.5/0.75/1 -> mean 0.75, std 0.25, half 0.621033
     assert euler["angle_error_rad"]["mean"] == pytest.approx(1.4)
     assert dq["grasp_success_rate"]["mean"] == pytest.approx(0.75)
-    assert dq["grasp_success_rate"]["ci95_high"] - 0.75 == pytest.approx(0.621033, abs=1e-5)
+    assert dq["grasp_success_rate"]["ci95_low"] == pytest.approx(0.75 - 0.621033, abs=1e-5)
+    assert dq["grasp_success_rate"]["ci95_high"] == 1.0 and dq["grasp_success_rate"]["clipped"]  # 1.371: clipped
     # The baselines and the camera check aggregate over the same runs.
     assert table["dq"]["blind"]["linear_error_m"]["mean"] == pytest.approx(0.0921)
     assert table["euler"]["shuffled_images"]["linear_error_m"]["mean"] == pytest.approx(0.1357)
@@ -274,6 +275,30 @@ def test_aggregate_over_two_rewards_and_three_seeds(tmp_path):
     assert fmt_interval(oracle["grasp_success_rate"], 2) == f"0.75 [{low:.2f}, {high:.2f}] (4 episodes; the same in all 3 runs)"
     held = aggregate_table_iii(runs, "held_out")
     assert held["dq"]["agent"]["linear_error_m"]["mean"] == pytest.approx(0.3)
+
+
+def test_an_interval_over_seeds_is_clipped_to_the_values_its_measure_can_take(tmp_path):
+    """Regression: the paper-budget grid's Euler grasp success 0.00 / 0.00 / 0.14 over three seeds printed
+    "0.05 ± 0.15 (n=3)", an interval down to -0.10, which no rate can be; the figures already clipped it. By hand:
+    euler grasp 0/0.25/0 -> mean 0.0833, std 0.144338, half 4.302653·0.144338/√3 = 0.358554, low -0.275 -> 0."""
+    runs = [load_run(d) for d in write_six_runs(tmp_path / "runs")]
+    table = aggregate_table_iii(runs)
+    grasp = table["euler"]["agent"]["grasp_success_rate"]
+    assert grasp["ci95_low"] == 0.0 and grasp["ci95_high"] == pytest.approx(0.083333 + 0.358554, abs=1e-5)
+    assert grasp["clipped"] and grasp["std"] == pytest.approx(0.144338, abs=1e-6)  # the raw interval stays recomputable
+    assert fmt_interval(grasp, 2) == "0.08 [0.00, 0.44] (n=3)"
+    # Inside its range an interval keeps its ± form and no mark.
+    linear = table["euler"]["agent"]["linear_error_m"]
+    assert "clipped" not in linear and fmt_interval(linear) == "0.750 ± 0.448 (n=3)"
+    assert fmt_interval(table["dq"]["agent"]["linear_error_m"]) == "0.200 [0.000, 0.448] (n=3)"  # 0.2 ± 0.248
+    # An angle past π (the largest rotation) and a linear error below 0 are clipped the same way.
+    from dqpipe.report.statistics import clipped_to_range
+    angle = clipped_to_range(seed_interval([0.5, 1.5, 3.1]), "angle_error_rad")
+    assert (angle["ci95_low"], angle["ci95_high"]) == (0.0, pytest.approx(np.pi)) and angle["clipped"]
+    assert fmt_interval(angle) == "1.700 [0.000, 3.142] (n=3)"
+    # An interval over one run's episodes (a Wilson interval, the baselines') is already inside: left as it is.
+    oracle = table["dq"]["oracle"]["grasp_success_rate"]
+    assert oracle["interval"] == "wilson" and "clipped" not in oracle
 
 
 def test_a_baseline_of_one_run_keeps_its_interval_over_episodes_and_the_agent_has_none(tmp_path):
@@ -326,7 +351,7 @@ def test_aggregate_cli_writes_report_json_and_figures(tmp_path, capsys):
     assert group["train"]["euler"]["agent"]["linear_error_m"]["mean"] == pytest.approx(0.75)
     assert len(group["runs"]) == 6 and group["label"] == "eq9"
     text = (out / "report.md").read_text()
-    assert "| linear error (m) | DQ | 0.11 | 0.200 ± 0.248 (n=3) |" in text
+    assert "| linear error (m) | DQ | 0.11 | 0.200 [0.000, 0.448] (n=3) |" in text  # 0.2 ± 0.248, clipped at 0
     assert "| linear error (m) | Euler | 0.71 | 0.750 ± 0.448 (n=3) |" in text
     assert "| 0.304 ± 0.020 (4 episodes; the same in all 3 runs) |" in text and "± 0.000" not in text
     verdicts = text.split("## Configuration")[0]

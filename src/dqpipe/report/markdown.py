@@ -28,13 +28,13 @@ def _fmt(value: float, digits: int = 3) -> str:
 
 def fmt_interval(entry: Mapping | None, digits: int = 3) -> str:
     """``mean ± half-width (n=…)`` of an eval.json / seed_interval entry; ``mean [low, high] (…)`` of a Wilson
-    interval (asymmetric); and for an entry over one run's episodes that every run measured alike
+    interval or of one clipped to its measure's range (both asymmetric); and for an entry over one run's episodes that every run measured alike
     (:func:`dqpipe.report.statistics.runs_interval`), the episodes and runs it stands on."""
     if not entry:
         return "n/a"
     if entry["n"] < 2:  # one value has no interval; "± 0" would claim a certainty it doesn't have
         return f"{_fmt(entry['mean'], digits)} (n={entry['n']}, no interval)"
-    if entry.get("interval") == "wilson":
+    if entry.get("interval") == "wilson" or entry.get("clipped"):  # asymmetric: no one half-width
         value = f"{_fmt(entry['mean'], digits)} [{_fmt(entry['ci95_low'], digits)}, {_fmt(entry['ci95_high'], digits)}]"
     else:
         value = f"{_fmt(entry['mean'], digits)} ± {_fmt((entry['ci95_high'] - entry['ci95_low']) / 2, digits)}"

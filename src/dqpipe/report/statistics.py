@@ -12,7 +12,7 @@ from scipy import stats
 from dqpipe.errors import DqpipeError
 from dqpipe.stats import interval
 from dqpipe.report.inputs import (
-    FIXED_POLICIES, POLICY_LABELS, RunMetrics, TRAINING_STAGES, TrainingCurve, episode_count, policy_sections,
+    FIXED_POLICIES, METRIC_RANGES, POLICY_LABELS, RunMetrics, TRAINING_STAGES, TrainingCurve, episode_count, policy_sections,
     reported_error_metrics,
 )
 
@@ -79,6 +79,21 @@ def runs_interval(values: Sequence[float], over_episodes: Mapping | None, *, fix
     return entry
 
 
+def clipped_to_range(entry: Mapping, metric: str) -> dict:
+    """``entry`` (a t-interval over runs) with ``ci95_low``/``ci95_high`` clipped to the values ``metric`` can take
+    (:data:`~dqpipe.report.inputs.METRIC_RANGES`; ``grasp_success_rate`` is a ``success_rate``), marked
+    ``clipped: true`` where a bound moved. Why: over two or three seeds the t-interval of a rate reached below 0
+    ("0.05 ± 0.15"), which no success rate can be; the true mean lies in the range, so the clipped interval covers
+    it at least as often. ``std`` and ``n`` stay, so the unclipped interval can be recomputed."""
+    if entry.get("ci95_low") is None or entry.get("over") == "episodes":
+        return dict(entry)
+    floor, ceiling = METRIC_RANGES.get("success_rate" if metric == "grasp_success_rate" else metric, (-math.inf, math.inf))
+    low, high = max(entry["ci95_low"], floor), min(entry["ci95_high"], ceiling)
+    if (low, high) == (entry["ci95_low"], entry["ci95_high"]):
+        return dict(entry)
+    return {**entry, "ci95_low": low, "ci95_high": high, "clipped": True}
+
+
 def band_over_seeds(curves: Sequence[tuple[np.ndarray, np.ndarray]], points: int = 200) -> dict[str, np.ndarray]:
     """Mean, std, min and max over several (steps, smoothed returns) curves on their common step range."""
     lo = max(float(s[0]) for s, _ in curves)
@@ -98,7 +113,8 @@ def aggregate_table_iii(runs: Sequence[RunMetrics], split: str = "train") -> dic
     ``split`` is ``train`` (eval.json's top level) or ``held_out``. Also aggregates the grasp success rate.
     Returns ``{reward: {"runs": n, policy: {metric: runs_interval}}}`` for each policy of
     :data:`~dqpipe.report.inputs.POLICY_LABELS` the runs hold (agent, camera check, baselines, oracle): a figure
-    every run measured alike (the baselines, the oracle) gets its interval over one run's episodes.
+    every run measured alike (the baselines, the oracle) gets its interval over one run's episodes; an interval over
+    runs that reaches past its measure's range is clipped to it (:func:`clipped_to_range`).
     """
     table: dict = {}
     for reward in sorted({r.reward for r in runs}):
@@ -117,12 +133,14 @@ def aggregate_table_iii(runs: Sequence[RunMetrics], split: str = "train") -> dic
                 # the cell and the verdict stand on the same runs, and one NaN does not blank the cell.
                 measured = [f["reach"][m] for f in found if _finite(f["reach"][m].get("mean"))]
                 if measured:
-                    row[policy][m] = runs_interval([e["mean"] for e in measured], measured[0], fixed_policy=fixed)
+                    row[policy][m] = clipped_to_range(
+                        runs_interval([e["mean"] for e in measured], measured[0], fixed_policy=fixed), m)
             grasped = [f for f in found if _finite((f.get("grasp") or {}).get("success_rate"))]
             if grasped:
-                row[policy]["grasp_success_rate"] = runs_interval(
+                row[policy]["grasp_success_rate"] = clipped_to_range(runs_interval(
                     [f["grasp"]["success_rate"] for f in grasped],
-                    wilson_entry(grasped[0]["grasp"]["success_rate"], episode_count(grasped[0])), fixed_policy=fixed)
+                    wilson_entry(grasped[0]["grasp"]["success_rate"], episode_count(grasped[0])), fixed_policy=fixed),
+                    "grasp_success_rate")
         if row["runs"]:
             table[reward] = row
     return table
