@@ -278,6 +278,7 @@ stages:
       - src/dqpipe/report/provenance.py
       - src/dqpipe/report/single.py
       - src/dqpipe/report/statistics.py
+      - src/dqpipe/report/targets.py
       - src/dqpipe/stats.py
       - metrics/eval.json
       - metrics/eval_per_object.json

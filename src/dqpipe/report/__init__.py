@@ -17,7 +17,7 @@ Two entry points:
 - ``python -m dqpipe.report per-object --runs DIR... [--metric M] [--split S]``: runs side by side per object.
 
 Modules: ``inputs`` (metrics files) → ``configurations``, ``statistics`` → ``figures`` and ``markdown`` (with ``provenance`` and
-``paper``'s figures) → ``single`` (one run), ``aggregate`` (several) and ``per_object``.
+``paper``'s figures) → ``targets`` → ``single`` (one run), ``aggregate`` (several) and ``per_object``.
 
 Figures are drawn with matplotlib's Agg renderer on ``matplotlib.figure.Figure`` objects (no pyplot
 global state, no display needed).
@@ -34,3 +34,4 @@ from dqpipe.report.per_object import *  # noqa: F401,F403
 from dqpipe.report.provenance import *  # noqa: F401,F403
 from dqpipe.report.single import *  # noqa: F401,F403
 from dqpipe.report.statistics import *  # noqa: F401,F403
+from dqpipe.report.targets import *  # noqa: F401,F403

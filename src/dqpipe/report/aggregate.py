@@ -29,8 +29,10 @@ from dqpipe.report.inputs import (
     read_validation,
     reported_error_metrics,
     run_compute,
+    run_wall_time_s,
 )
 from dqpipe.report.markdown import _fmt, _table, fmt_interval
+from dqpipe.report.targets import Target, check_targets, targets_markdown
 from dqpipe.report.paper import PAPER_GRASP_SOURCE, PAPER_GRASP_SUCCESS, PAPER_TABLE_III
 from dqpipe.report.statistics import (
     AGENT_MEASURES,
@@ -179,9 +181,10 @@ def videos_markdown(videos: Sequence[str]) -> list[str]:
 
 
 def aggregate_markdown(groups: Sequence[Mapping], runs: Sequence[RunMetrics], figures_subdir: str,
-                       videos: Sequence[str] = ()) -> str:
+                       videos: Sequence[str] = (), targets: Sequence[Mapping] = ()) -> str:
     """``report.md`` of several runs: per configuration, the verdict, Table III and Fig. 4 over seeds, held-out
-    objects apart; the evaluation videos; then the runs and the code revisions they came from."""
+    objects apart; the targets (:func:`dqpipe.report.targets.check_targets`); the evaluation videos; then the runs
+    and the code revisions they came from."""
     out = ["# dqpipe aggregate report: DQ vs Euler over seeds", "",
            ("Each run's mean over its evaluation episodes, then the mean over runs with a 95 % t-interval over runs "
             "(± half-width, n = runs; written [low, high] where it reached past the values a measure can take, as a rate "
@@ -203,6 +206,7 @@ def aggregate_markdown(groups: Sequence[Mapping], runs: Sequence[RunMetrics], fi
     out += [verdict_markdown(f'{g["label"]}, against {REWARD_LABELS[other]}', compare_rewards(g["runs"], "train", other=other),
                              other) + "\n"
             for g in groups for other in REWARDS if other not in ("dq", "euler") and any(r.reward == other for r in g["runs"])]
+    out += targets_markdown(targets)
     for g in groups:
         out += [f"## Configuration: {g['label']}", ""]
         if g["differences"]:
@@ -252,11 +256,12 @@ def _json_numbers(value):
 
 
 def build_aggregate(runs: Sequence[RunMetrics], out_dir: Path, *, smoothing_window: int = 20, band: str = "minmax",
-                    figures_subdir: str = "figures", videos_dir: Path | None = None) -> Path:
+                    figures_subdir: str = "figures", videos_dir: Path | None = None,
+                    targets: Sequence[Target] = ()) -> Path:
     """Write the multi-seed report to ``out_dir``: ``report.md``, ``aggregate.json`` and ``figures/``, each
     replaced whole (whatever else ``out_dir`` holds, such as the runs or the videos, is left alone): one Table
-    III, Fig. 4 and verdict per configuration (:func:`~dqpipe.report.configurations.group_runs`); the GIFs under
-    ``videos_dir`` are linked from the report."""
+    III, Fig. 4 and verdict per configuration (:func:`~dqpipe.report.configurations.group_runs`), each of
+    ``targets`` checked against it; the GIFs under ``videos_dir`` are linked from the report."""
     if not runs:
         raise DqpipeError("no evaluated runs to aggregate: pass --runs DIR... or --experiments exp.json with metrics/eval.json")
     out_dir = Path(out_dir)
@@ -288,12 +293,13 @@ def build_aggregate(runs: Sequence[RunMetrics], out_dir: Path, *, smoothing_wind
                            "runs": group.runs, "train": table, "held_out": aggregate_table_iii(group.runs, "held_out"),
                            "comparison": compare_rewards(group.runs, "train"),
                            "comparison_held_out": compare_rewards(group.runs, "held_out"), "figures": drawn})
+    checked = check_targets(targets, groups)
     write_json_atomic(out_dir / "aggregate.json", _json_numbers({
         "configurations": [{**{k: v for k, v in g.items() if k != "runs"},
                             "runs": [{"name": r.name, "reward": r.reward, "seed": r.seed, "revision": r.revision}
                                      for r in g["runs"]]} for g in groups],
-        "videos": videos}))
-    write_text_atomic(out_dir / "report.md", aggregate_markdown(groups, runs, figures_subdir, videos))
+        "targets": checked, "videos": videos}))
+    write_text_atomic(out_dir / "report.md", aggregate_markdown(groups, runs, figures_subdir, videos, checked))
     return out_dir / "report.md"
 
 
@@ -365,9 +371,7 @@ def run_table_row(run_dir: Path) -> dict:
         "pretrain_final_validation_linear_error_m": float(validation["linear_error_m"][-1]),
         # What the wall time was measured on, and what the encoder computed in ("" where not recorded).
         **_compute_columns(summaries),
-        # Training (every session's, where recorded) plus evaluation.
-        "wall_time_s": round(sum(float(s.get("wall_seconds", s.get("wall_seconds_this_session", 0.0))) for s in summaries)
-                             + float(metrics.get("wall_seconds", 0.0)), 1),
+        "wall_time_s": round(run_wall_time_s(summaries, metrics), 1),
     }
 
 

@@ -11,6 +11,7 @@ from dqpipe.config import REWARD_FORMS
 from dqpipe.report.aggregate import build_aggregate, write_run_table
 from dqpipe.report.inputs import load_run, read_exp_show, runs_from_exp_show
 from dqpipe.report.per_object import METRICS, SPLITS, per_object_markdown
+from dqpipe.report.targets import read_targets
 
 
 def _window(text: str) -> int:
@@ -25,7 +26,7 @@ def _window(text: str) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m dqpipe.report aggregate --runs DIR... [--experiments exp.json] --out DIR``, or
+    """``python -m dqpipe.report aggregate --runs DIR... [--experiments exp.json] [--targets FILE] --out DIR``, or
     ``python -m dqpipe.report table --runs DIR... --out table.csv``, or
     ``python -m dqpipe.report per-object --runs DIR... [--metric M] [--split S]`` (markdown on stdout)."""
     parser = argparse.ArgumentParser(prog="python -m dqpipe.report", description=__doc__.splitlines()[0])
@@ -38,6 +39,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     agg.add_argument("--band", choices=("minmax", "std"), default="minmax", help="band over seeds in Fig. 3")
     agg.add_argument("--videos", type=Path, help="a folder of evaluation GIFs (python -m dqpipe.video) to link from the report")
     agg.add_argument("--reward-form", choices=REWARD_FORMS, help="aggregate only the runs of this reward form")
+    agg.add_argument("--targets", type=Path, help="a YAML list of targets to check (dqpipe.report.targets), e.g. "
+                                                  "results/paper-budget/targets.yaml")
     tab = sub.add_parser("table", help="one row per run: errors beside blind, shuffled images and validation")
     tab.add_argument("--runs", nargs="+", type=Path, required=True, help="run folders, each holding metrics/ and params.yaml")
     tab.add_argument("--out", type=Path, required=True, help="the CSV to write")
@@ -58,12 +61,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return exit_status(table)
 
     def aggregate() -> None:
+        targets = read_targets(args.targets) if args.targets is not None else ()  # a bad file fails before any run is read
         runs = [load_run(d) for d in args.runs]
         if args.experiments is not None:
             runs += runs_from_exp_show(read_exp_show(args.experiments))
         if args.reward_form is not None:
             runs = [r for r in runs if r.reward_form == args.reward_form]
-        path = build_aggregate(runs, args.out, smoothing_window=args.window, band=args.band, videos_dir=args.videos)
+        path = build_aggregate(runs, args.out, smoothing_window=args.window, band=args.band, videos_dir=args.videos,
+                               targets=targets)
         print(f"report: {len(runs)} runs -> {path}")
 
     return exit_status(aggregate)

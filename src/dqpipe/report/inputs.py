@@ -188,6 +188,10 @@ class RunMetrics:
     compute: Mapping | None = None
     """What computed the run (:mod:`dqpipe.learn.compute`: device, precision, processor, ...), its training stages'
     ``summary.json`` records merged; None where the code predates the record."""
+    wall_time_s: float | None = None
+    """:func:`run_wall_time_s` of a run folder (seconds); None for an experiment (no training summaries)."""
+    metrics_dir: Path | None = None
+    """The run's ``metrics/`` folder where it was read from one (its ``eval_episodes.csv``: every episode's row)."""
 
 
 TRAINING_SUMMARIES = tuple(f"metrics/{stage}/summary.json" for stage in TRAINING_STAGES)
@@ -197,6 +201,13 @@ def run_compute(summaries: Sequence[Mapping | None]) -> dict | None:
     """The ``compute`` records of a run's training summaries merged into one (None where none has one)."""
     records = [s["compute"] for s in summaries if s and isinstance(s.get("compute"), Mapping)]
     return merge(records) if records else None
+
+
+def run_wall_time_s(summaries: Sequence[Mapping | None], metrics: Mapping) -> float:
+    """A run's wall time in seconds: its training stages' (every session's, where recorded: else the last session's)
+    plus its evaluation's."""
+    training = sum(float(s.get("wall_seconds", s.get("wall_seconds_this_session", 0.0))) for s in summaries if s)
+    return training + float(metrics.get("wall_seconds", 0.0))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -244,7 +255,8 @@ def load_run(run_dir: Path) -> RunMetrics:
     return RunMetrics(name=run_dir.name, reward=reward, seed=metrics.get("seed", raw.get("seed")), eval=metrics,
                       curve=read_training_curve(run_dir / "metrics"),
                       reward_form=metrics.get("reward_form", raw.get("reward_form", "eq9")), params=raw, revision=revision,
-                      compute=run_compute(files.summaries))
+                      compute=run_compute(files.summaries), wall_time_s=run_wall_time_s(files.summaries, metrics),
+                      metrics_dir=run_dir / "metrics")
 
 
 def _file_data(files: Mapping | None, path: str) -> dict | None:
