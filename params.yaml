@@ -56,6 +56,7 @@ convert:
 scene:
   table_size_m: [1.2, 1.0, 0.05]
   table_top_z_m: 0.75                # world z of the table top
+  ground_z_m: 0.0                    # world z of the ground under the table: where a dropped object lands (no camera sees it)
   robot_base_xyz_m: [0.0, 0.0, 0.75] # UR5e base on the table
   spawn_center_xy_m: [0.0, -0.5]     # object spawn region, robot base frame
   spawn_half_extent_m: [0.12, 0.10]

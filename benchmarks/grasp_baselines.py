@@ -3,7 +3,7 @@
 The evaluate stage's own lists (``evaluate.episodes`` per split, ``evaluate.episode_seed``) of the training and the
 held-out objects; each episode reaches with the policy, then runs the grasp task (``evaluate.grasp``: close until
 contact, lift home, nothing falls). Beside each success rate its Wilson 95 % interval, and the objects that
-left the table (``grasp_lift_m`` below ``--drop-m``; the scene has no floor, so they fall until the task ends).
+left the table (``grasp_lift_m`` below ``--drop-m``: they land on the ground, ``scene.ground_z_m``).
 No agent and no reward: the figures measure the scene, the gripper and the grasp check. Run from the repository
 root after `dvc repro scene` (one process, about 4 s an episode on a 2-core machine):
     python benchmarks/grasp_baselines.py [--episodes N] [--set KEY=VALUE ...] [--out FILE]

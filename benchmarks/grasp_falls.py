@@ -1,7 +1,8 @@
 """Objects that leave the table during the grasp task, in finished runs' evaluation episodes (JSON).
 
-The scene has a table and no floor, so an object pushed or flung off the table falls until the grasp task
-ends: its ``grasp_lift_m`` is then tens of metres below zero. Such a grasp is a failure either way (the
+An object pushed or flung off the table lands on the ground (``scene.ground_z_m``, 0.75 m below the table top),
+so its ``grasp_lift_m`` is about -0.7 m; in runs from before the scene had a ground it fell until the grasp task
+ended, tens of metres below zero. Such a grasp is a failure either way (the
 success test needs the object held and higher than it started); this counts how often it happens, and
 splits the falls by whether the hand had gripped the object after closing (at least ``min_fingers`` of the
 run's ``evaluate.grasp``: a grasp lost while carrying, or the object squeezed out) or never had (pushed off).

@@ -209,6 +209,7 @@ def test_a_key_given_twice_is_refused_with_its_line(tmp_path, old, new, key):
         ({"finetune.warmup_steps": 16500}, r"finetune.warmup_steps=16500 leaves fine-tuning .* lower it below finetune.steps"),
         ({"sac.buffer_size": 255}, r"sac.buffer_size=255 is below sac.batch_size=256 .*: raise sac.buffer_size or lower"),
         ({"sac.buffer_size": 1, "sac.batch_size": 1, "finetune.warmup_steps": 1}, r"sac.buffer_size=1 must be >= 2"),
+        ({"scene.ground_z_m": 0.71}, r"scene.ground_z_m=0.71 is above the table's underside .* = 0.7\): lower it"),
     ],
 )
 def test_ranges_are_refused_with_the_fix(changes, message):
@@ -232,6 +233,7 @@ def test_range_bounds_themselves_are_valid():
     data["sac"].update(gamma=1.0, tau=1.0, learning_starts=43499, buffer_size=256)
     data["scene"]["spawn_half_extent_m"] = [0.0, 0.0]
     data["finetune"]["warmup_steps"] = 16499
+    data["scene"]["ground_z_m"] = 0.7  # the table's underside on the ground
     params = params_from_dict(data)
     assert params.sac.gamma == 1.0 and params.sac.learning_starts == params.pretrain.steps - 1
 

@@ -254,6 +254,14 @@ def test_released_object_falls_with_its_real_mass(make_env):
     unwrapped.world.step(240)
     fallen, _ = unwrapped.object_pose()
     assert fallen[2] == pytest.approx(position[2], abs=0.005)
+    # Pushed off the table's edge it lands on the ground (the base frame's z 0 is the table top), not in free fall.
+    table_top_base_z = unwrapped.robot.table_top_base_z_m
+    unwrapped.world.set_body_pose(unwrapped.object_body, *unwrapped.world.pose_base_to_world(
+        np.array([0.0, -1.5, table_top_base_z + 0.05]), quat))
+    unwrapped.world.step(2 * 240)
+    landed, _ = unwrapped.object_pose()
+    drop = unwrapped.scene.table_top_z_m - unwrapped.scene.ground_z_m
+    assert landed[2] == pytest.approx(position[2] - drop, abs=0.02)
 
 
 def test_a_repeated_object_is_moved_not_reloaded_and_held_again(make_env):

@@ -111,6 +111,45 @@ def test_robot_base_does_not_collide_with_the_table(world, light_ur5e):
         world.link_index(robot, "no_such_link")
 
 
+def test_an_object_off_the_table_lands_on_the_ground(box_urdf):
+    """Regression: with no ground, an object the gripper threw off the table fell until the task ended (grasp lifts
+    of -29 to -53 m in the evaluation's rows)."""
+    with World(**SCENE) as world:
+        world.add_table()
+        ground = world.add_ground()
+        box = world.load_object(box_urdf, world.spawn_center_world_m + [0.0, -1.0, 0.10])  # past the table's edge
+        world.step(2 * 240)
+        pos, _ = world.body_pose(box)
+        assert pos[2] == pytest.approx(SCENE["ground_z_m"] + BOX_HALF_M, abs=2e-3)
+        assert world.contacts(box, ground)
+        with pytest.raises(RuntimeError, match="already"):
+            world.add_ground()
+
+
+def _render_below_the_table(world: World) -> tuple[np.ndarray, np.ndarray]:
+    """A camera beside the table looking down past its edge at the ground: colour and depth."""
+    view = p.computeViewMatrix([1.5, -0.5, 1.2], [0.0, -0.5, 0.0], [0, 0, 1], physicsClientId=world.client_id)
+    projection = p.computeProjectionMatrixFOV(70, 1.0, 0.05, 4.0, physicsClientId=world.client_id)
+    _, _, rgb, depth, _ = p.getCameraImage(48, 48, view, projection, renderer=p.ER_TINY_RENDERER,
+                                           physicsClientId=world.client_id)
+    return np.asarray(rgb), np.asarray(depth)
+
+
+def test_no_camera_sees_the_ground():
+    """The ground only stops falling bodies: the images are those of a world without it (PyBullet draws a body that has
+    no visual from its collision shape; a fully transparent visual is skipped)."""
+    images = []
+    for with_ground in (False, True):
+        with World(**SCENE) as world:
+            world.add_table()
+            if with_ground:
+                world.add_ground()
+            images.append(_render_below_the_table(world))
+    (rgb, depth), (rgb_ground, depth_ground) = images
+    assert np.array_equal(rgb, rgb_ground) and np.array_equal(depth, depth_ground)
+    assert (depth < 1.0).any() and (depth == 1.0).any()  # the view holds the table and empty space below it
+
+
 def test_frame_conversions_round_trip_and_yaw():
     with World(**SCENE, robot_base_yaw_rad=math.pi / 2) as w:
         base = np.array([[0.0, -0.5, 0.0], [0.1, 0.2, 0.3]])

@@ -142,6 +142,9 @@ class SceneParams:
     depth_far_m: float = dataclasses.field(default=2.0, metadata=_check(_positive))
     table_friction: float = dataclasses.field(default=1.0, metadata=_check(_non_negative))
     """The table top's Coulomb friction coefficient (PyBullet's lateralFriction)."""
+    ground_z_m: float = 0.0
+    """World z of the ground the table stands on (``dqpipe.sim.world.World.add_ground``): what an object that leaves
+    the table lands on. Collision only: no camera sees it (a params file without it: 0)."""
     finger_pad_friction: float = dataclasses.field(default=1.0, metadata=_check(_non_negative))
     """The same for every link of the three fingers (with PyBullet's friction anchors: ``dqpipe.sim.gripper``)."""
 
@@ -471,6 +474,9 @@ def _check_ranges(params: Params) -> None:
         if not low < high:
             raise ConfigError(f"env.workspace_low_xy_m={list(env.workspace_low_xy_m)} must be below "
                               f"env.workspace_high_xy_m={list(env.workspace_high_xy_m)} in {axis}: swap or widen them")
+    if not scene.ground_z_m <= scene.table_top_z_m - scene.table_size_m[2]:  # the table stands on the ground
+        raise ConfigError(f"scene.ground_z_m={scene.ground_z_m} is above the table's underside (scene.table_top_z_m - "
+                          f"scene.table_size_m[2] = {scene.table_top_z_m - scene.table_size_m[2]:g}): lower it")
     if not scene.depth_near_m < scene.depth_far_m:  # the cameras' clipping planes (dqpipe.sim.cameras)
         raise ConfigError(f"scene.depth_near_m={scene.depth_near_m} must be below scene.depth_far_m={scene.depth_far_m} "
                           "(the cameras' depth range): swap them")

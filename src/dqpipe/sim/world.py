@@ -1,4 +1,4 @@
-"""The PyBullet world: one physics client, the table, robot and object bodies, stepping, contacts.
+"""The PyBullet world: one physics client, the table, the ground under it, robot and object bodies, stepping, contacts.
 
 A :class:`World` owns exactly one PyBullet client (``p.connect(p.DIRECT)``, headless) and passes its
 ``physicsClientId`` on every call; nothing in dqpipe uses PyBullet's global default client.
@@ -37,6 +37,8 @@ QuatXYZW = tuple[float, float, float, float]
 IDENTITY_QUAT_XYZW: QuatXYZW = (0.0, 0.0, 0.0, 1.0)
 DEFAULT_TIME_STEP_S = TIME_STEP_S
 GRAVITY_M_S2 = 9.81
+GROUND_HALF_WIDTH_M = 20.0  # metres about the robot base: far wider than the table, wherever an object leaves it
+GROUND_HALF_THICKNESS_M = 0.5  # thick, so that a fast body cannot tunnel through it in one time step
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,6 +70,7 @@ class World:
         spawn_center_xy_m: centre of the object spawn region, robot base frame (x, y).
         spawn_half_extent_m: half sizes (x, y) of the spawn region, robot base frame.
         table_friction: Coulomb friction coefficient of the table top (:meth:`add_table`).
+        ground_z_m: world z of the ground under the table (:meth:`add_ground`).
         robot_base_yaw_rad: rotation of the robot base frame about world z.
         time_step_s: physics time step.
         gravity_m_s2: magnitude of gravity along world -z.
@@ -84,6 +87,7 @@ class World:
         spawn_center_xy_m: Sequence[float],
         spawn_half_extent_m: Sequence[float],
         table_friction: float,
+        ground_z_m: float = 0.0,
         robot_base_yaw_rad: float = 0.0,
         time_step_s: float = DEFAULT_TIME_STEP_S,
         gravity_m_s2: float = GRAVITY_M_S2,
@@ -95,8 +99,10 @@ class World:
         self.spawn_half_extent_m = (float(spawn_half_extent_m[0]), float(spawn_half_extent_m[1]))
         self.robot_base_yaw_rad = float(robot_base_yaw_rad)
         self.table_friction = float(table_friction)
+        self.ground_z_m = float(ground_z_m)
         self.time_step_s = float(time_step_s)
         self.table_id: int | None = None
+        self.ground_id: int | None = None
         self.robot_id: int | None = None
         self._dynamics: dict[int, tuple[float, tuple[float, float, float]]] = {}  # of bodies held static
         self.steps_taken = 0
@@ -123,6 +129,7 @@ class World:
             spawn_center_xy_m=scene.spawn_center_xy_m,
             spawn_half_extent_m=scene.spawn_half_extent_m,
             table_friction=scene.table_friction,
+            ground_z_m=scene.ground_z_m,
         )
 
     @classmethod
@@ -229,6 +236,28 @@ class World:
         if self.robot_id is not None:
             self._ignore_table_for_robot_base(self.robot_id)
         return self.table_id
+
+    def add_ground(self) -> int:
+        """Add the static ground whose top lies at ``ground_z_m``; return its body id.
+
+        Why: without it an object thrown off the table fell until the episode ended (a grasp's lift of -40 m). It is
+        a box, not an infinite plane, so that nothing far above it (the arm, the table's objects) pairs with it in
+        the broad phase; and its visual is fully transparent, which PyBullet's renderer skips (a body with no visual
+        is drawn from its collision shape), so the cameras' images are those of a world without it.
+        """
+        if self.ground_id is not None:
+            raise RuntimeError("the ground is already in this world")
+        cid = self.client_id
+        half = [GROUND_HALF_WIDTH_M, GROUND_HALF_WIDTH_M, GROUND_HALF_THICKNESS_M]
+        self.ground_id = p.createMultiBody(
+            baseMass=0.0,
+            baseCollisionShapeIndex=p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid),
+            baseVisualShapeIndex=p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=[0.0, 0.0, 0.0, 0.0],
+                                                     physicsClientId=cid),
+            basePosition=[self.robot_base_xyz_m[0], self.robot_base_xyz_m[1], self.ground_z_m - GROUND_HALF_THICKNESS_M],
+            physicsClientId=cid,
+        )
+        return self.ground_id
 
     def load_robot(
         self,
