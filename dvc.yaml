@@ -203,6 +203,7 @@ stages:
       - src/dqpipe/assets/catalogue.py
       - src/dqpipe/assets/ycb_objects.csv
       - src/dqpipe/cli.py
+      - src/dqpipe/compute_record.py
       - src/dqpipe/config.py
       - src/dqpipe/dq.py
       - src/dqpipe/env.py

@@ -53,6 +53,17 @@ def test_describe_names_the_machine_and_the_resolved_precision(native_bf16):
     record = describe(sac)
     assert record["device"] == "cpu" and record["precision"] == ("bf16" if native_bf16 else "fp32")
     assert record["torch_threads"] == 3 and record["processor"] and record["cpus"] >= 1 and record["torch"]
+    # The other packages whose code computes the numbers: no stage depends on their versions, so the record names them.
+    import pybullet  # noqa: F401  (its version is only in its metadata)
+    from importlib import metadata
+    assert record["pybullet"] == metadata.version("pybullet") and record["numpy"] == __import__("numpy").__version__
+    assert record["stable_baselines3"] == __import__("stable_baselines3").__version__ and record["gymnasium"]
+
+
+def test_package_versions_name_a_missing_package_instead_of_failing():
+    from dqpipe.compute_record import package_versions
+    assert package_versions(("numpy", "no-such-package-dqpipe")) == {
+        "numpy": __import__("numpy").__version__, "no_such_package_dqpipe": "not installed"}
 
 
 records = st.lists(st.fixed_dictionaries({"precision": st.sampled_from(["bf16", "fp32"]), "cpus": st.integers(1, 4)}),

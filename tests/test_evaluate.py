@@ -110,6 +110,7 @@ def test_evaluation_writes_every_documented_key(tiny_model, scene_assets, tmp_pa
     top_level_params = set(dataclasses.asdict(params))
     assert not set(metrics) & top_level_params
     assert metrics["run"]["reward"] == params.reward and metrics["run"]["seed"] == params.seed
+    assert metrics["packages"]["pybullet"] and metrics["packages"]["stable_baselines3"]  # what computed the episodes
     sections = [metrics, metrics["held_out"], metrics["oracle"], metrics["held_out"]["oracle"],
                 metrics["ablation"]["shuffled_images"]]
     sections += [split["baselines"][name] for split in (metrics, metrics["held_out"]) for name in ("do_nothing", "blind")]

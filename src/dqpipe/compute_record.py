@@ -5,6 +5,24 @@ stage's ``summary.json``; the report reads them): plain data, so the report need
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from importlib import metadata
+
+RESULT_PACKAGES = ("pybullet", "stable-baselines3", "gymnasium", "numpy")
+"""The installed packages besides torch (which the record names apart) whose code computes a run's numbers: the
+simulator, the learner, the env API, the arrays. No stage depends on their versions (a bump would re-run hours of
+training whatever it changed), so the record says which ran: an upgrade shows in ``dvc exp show`` and the report."""
+
+
+def package_versions(packages: Sequence[str] = RESULT_PACKAGES) -> dict[str, str]:
+    """``{name: installed version}`` of ``packages`` (``not installed`` where absent), names with ``_`` for ``-``
+    (flat keys that DVC's metrics show as they are). Read from the installed metadata: nothing is imported."""
+    versions = {}
+    for name in packages:
+        try:
+            versions[name.replace("-", "_")] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name.replace("-", "_")] = "not installed"
+    return versions
 
 
 def merge(records: Sequence[Mapping]) -> dict:

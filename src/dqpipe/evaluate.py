@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dqpipe.compute_record import package_versions
 from dqpipe.config import SUCCESS_RADIUS_M, GraspParams, Params
 from dqpipe.manipulation import grasp_and_carry_home
 from dqpipe.stats import success_key, summarize, summarize_per_object, summarize_reach  # noqa: F401 (re-exported)
@@ -393,6 +394,8 @@ def evaluate_agent(params, model_path, *, scene_dir, objects_manifest) -> tuple[
     metrics = {"episodes": params.evaluate.episodes, "episode_seed": params.evaluate.episode_seed,
                "run": {"reward": params.reward, "reward_form": params.reward_form, "encoder": params.sac.encoder,
                        "seed": params.seed, "model": model_path.as_posix()},
+               # The simulator's version among them: the episodes' physics (training records its own).
+               "packages": package_versions(),
                "blind_pose": {"position_m": blind_position.tolist(), "quat_xyzw": blind_quat.tolist()}}
 
     rows: list[dict] = []
