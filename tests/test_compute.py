@@ -53,17 +53,24 @@ def test_describe_names_the_machine_and_the_resolved_precision(native_bf16):
     record = describe(sac)
     assert record["device"] == "cpu" and record["precision"] == ("bf16" if native_bf16 else "fp32")
     assert record["torch_threads"] == 3 and record["processor"] and record["cpus"] >= 1 and record["torch"]
-    # The other packages whose code computes the numbers: no stage depends on their versions, so the record names them.
-    import pybullet  # noqa: F401  (its version is only in its metadata)
+    assert "pybullet" not in record  # the packages are a record of their own: a numpy bump is no other machine
+
+
+def test_package_versions_are_the_installed_ones_and_name_a_missing_package_instead_of_failing():
+    """No stage depends on these packages' versions, so the training summaries and eval.json name them."""
     from importlib import metadata
-    assert record["pybullet"] == metadata.version("pybullet") and record["numpy"] == __import__("numpy").__version__
-    assert record["stable_baselines3"] == __import__("stable_baselines3").__version__ and record["gymnasium"]
 
-
-def test_package_versions_name_a_missing_package_instead_of_failing():
-    from dqpipe.compute_record import package_versions
+    import gymnasium
+    import numpy
+    import stable_baselines3
+    from dqpipe.compute_record import package_changes, package_versions
+    assert package_versions() == {"pybullet": metadata.version("pybullet"), "stable_baselines3": stable_baselines3.__version__,
+                                  "gymnasium": gymnasium.__version__, "numpy": numpy.__version__}
     assert package_versions(("numpy", "no-such-package-dqpipe")) == {
-        "numpy": __import__("numpy").__version__, "no_such_package_dqpipe": "not installed"}
+        "numpy": numpy.__version__, "no_such_package_dqpipe": "not installed"}
+    assert package_changes({"numpy": "1.0", "pybullet": "3.2"}, {"numpy": "2.0", "pybullet": "3.2", "gymnasium": "1.1"}) == [
+        "numpy 1.0 → 2.0", "gymnasium not recorded → 1.1"]
+    assert package_changes({"numpy": "1.0"}, {"numpy": "1.0"}) == []
 
 
 records = st.lists(st.fixed_dictionaries({"precision": st.sampled_from(["bf16", "fp32"]), "cpus": st.integers(1, 4)}),

@@ -16,6 +16,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from processes import group_processes, wait_until_group_ends
 
+from dqpipe.compute_record import package_versions
 from dqpipe.env import ReachEnv
 from dqpipe.errors import ConfigError
 from dqpipe.evaluate import evaluate_agent, evaluation_episodes, oracle_policy, run_episode
@@ -110,7 +111,7 @@ def test_evaluation_writes_every_documented_key(tiny_model, scene_assets, tmp_pa
     top_level_params = set(dataclasses.asdict(params))
     assert not set(metrics) & top_level_params
     assert metrics["run"]["reward"] == params.reward and metrics["run"]["seed"] == params.seed
-    assert metrics["packages"]["pybullet"] and metrics["packages"]["stable_baselines3"]  # what computed the episodes
+    assert metrics["packages"] == package_versions()  # what computed the episodes (no stage depends on it)
     sections = [metrics, metrics["held_out"], metrics["oracle"], metrics["held_out"]["oracle"],
                 metrics["ablation"]["shuffled_images"]]
     sections += [split["baselines"][name] for split in (metrics, metrics["held_out"]) for name in ("do_nothing", "blind")]

@@ -17,6 +17,7 @@ import pytest
 import torch
 from processes import group_processes, wait_until_group_ends
 
+from dqpipe.compute_record import package_versions
 from dqpipe.errors import ConfigError, DqpipeError, RunStopped
 from dqpipe.learn.agent import ImageSAC
 from dqpipe.learn.checkpoint import latest_checkpoint
@@ -140,9 +141,12 @@ TrainingRun(params, "pretrain", RunPaths(Path({str(tmp_path / 'run')!r}), Path({
     assert killed_at < steps and killed_state["wall_seconds"] > 0
     [this_machine] = killed_state["compute"]
     assert this_machine == describe(params.sac)
-    # The killed session as if it had run on another kind of machine: the resumed run must say so.
+    [these_packages] = killed_state["packages"]
+    assert these_packages == package_versions() and "pybullet" not in this_machine  # a record of their own
+    # The killed session as if it had run on another kind of machine, with an older pybullet: the resumed run must say so.
     other = {**this_machine, "precision": "bf16" if this_machine["precision"] == "fp32" else "fp32", "processor": "Other CPU"}
-    state.write_text(json.dumps({**killed_state, "compute": [other]}))
+    older = {**these_packages, "pybullet": "3.0.0"}
+    state.write_text(json.dumps({**killed_state, "compute": [other], "packages": [older]}))
     finished = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
     assert finished.returncode == 0, finished.stderr[-2000:]
     assert f"resuming from the checkpoint at step {killed_at}" in finished.stdout
@@ -151,6 +155,9 @@ TrainingRun(params, "pretrain", RunPaths(Path({str(tmp_path / 'run')!r}), Path({
     assert summary["steps"] >= steps and summary["resumed_from_step"] == killed_at
     assert summary["compute"]["precision"] == f"{other['precision']} | {this_machine['precision']}"
     assert summary["compute"]["processor"] == f"Other CPU | {this_machine['processor']}"
+    assert f"pretrain: warning: resumed with other package versions (pybullet 3.0.0 → {these_packages['pybullet']})" \
+        in finished.stdout
+    assert summary["packages"] == {**these_packages, "pybullet": f"3.0.0 | {these_packages['pybullet']}"}
     # The run's wall time counts the killed session's up to its checkpoint, not only the resumed one's.
     assert summary["wall_seconds"] == pytest.approx(killed_state["wall_seconds"] + summary["wall_seconds_this_session"], abs=0.2)
     validated = [int(line.split(",")[0]) for line in (tmp_path / "metrics" / "validation.csv").read_text().splitlines()[1:]]

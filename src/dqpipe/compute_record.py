@@ -8,9 +8,10 @@ from collections.abc import Mapping, Sequence
 from importlib import metadata
 
 RESULT_PACKAGES = ("pybullet", "stable-baselines3", "gymnasium", "numpy")
-"""The installed packages besides torch (which the record names apart) whose code computes a run's numbers: the
+"""The installed packages besides torch (which the compute record names) whose code computes a run's numbers: the
 simulator, the learner, the env API, the arrays. No stage depends on their versions (a bump would re-run hours of
-training whatever it changed), so the record says which ran: an upgrade shows in ``dvc exp show`` and the report."""
+training whatever it changed), so the training summaries (``packages``) and ``eval.json`` say which ran: an upgrade
+shows in ``dvc exp show`` and ``dvc metrics diff``."""
 
 
 def package_versions(packages: Sequence[str] = RESULT_PACKAGES) -> dict[str, str]:
@@ -42,3 +43,11 @@ def label(record: Mapping | None) -> str:
     threads = record.get("torch_threads", "?")
     return (f"{record.get('device', '?')} {record.get('precision', '?')}, {record.get('processor', '?')}, "
             f"{threads} torch thread{'' if threads == 1 else 's'}")
+
+
+def package_changes(before: Mapping, now: Mapping) -> list[str]:
+    """``name before → now`` for each package whose version differs between two :func:`package_versions` records
+    (a package one of them lacks counts as ``not recorded``), in ``now``'s order then ``before``'s."""
+    names = dict.fromkeys([*now, *before])
+    return [f"{name} {before.get(name, 'not recorded')} → {now.get(name, 'not recorded')}"
+            for name in names if before.get(name) != now.get(name)]

@@ -1,4 +1,4 @@
-"""What computes a training run: its device, the encoder's numeric precision, torch threads, processor and packages.
+"""What computes a training run: its device, the encoder's numeric precision, torch threads and processor.
 
 A seeded run repeats bit for bit only on the same kind of machine. ``sac.precision: auto`` trains the image
 encoder in bf16 where the hardware computes bf16 natively (oneDNN bf16, e.g. AMX, on a CPU; bf16 CUDA) and in
@@ -18,7 +18,6 @@ from pathlib import Path
 import torch as th
 from stable_baselines3.common.utils import get_device
 
-from dqpipe.compute_record import package_versions
 from dqpipe.config import SacParams
 from dqpipe.errors import ConfigError
 from dqpipe.learn.policy import bf16_supported
@@ -57,12 +56,13 @@ def resolve_device(name: str) -> th.device:
 
 def describe(sac: SacParams) -> dict:
     """The record of what computes a run with ``sac``: device (cpu | cuda), precision (bf16 | fp32), torch threads,
-    torch version, processor and CPU count, and the versions of the other packages that compute its numbers
-    (:func:`dqpipe.compute_record.package_versions`). Equal records: the same kind of computation."""
+    torch version, processor and CPU count. Equal records: the same kind of computation. (The other packages'
+    versions are a record of their own, :func:`dqpipe.compute_record.package_versions`: a numpy bump is no other
+    kind of machine.)"""
     device = resolve_device(sac.device)
     record = {"device": device.type, "precision": resolve_precision(sac.precision, device),
               "torch_threads": int(sac.torch_threads), "torch": th.__version__,
-              "processor": processor_name(), "cpus": os.cpu_count(), **package_versions()}
+              "processor": processor_name(), "cpus": os.cpu_count()}
     if device.type == "cuda":
         record["gpu"] = th.cuda.get_device_name(device)
     return record

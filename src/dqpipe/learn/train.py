@@ -55,7 +55,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import SubprocVecEnv
 
-from dqpipe.compute_record import label, merge
+from dqpipe.compute_record import label, merge, package_changes, package_versions
 from dqpipe.config import Params
 from dqpipe.env import ReachEnv
 from dqpipe.errors import DqpipeError, RunStopped
@@ -275,6 +275,7 @@ class TrainingRun:
         self.best: dict | None = None
         self.last_validated: int | None = None
         self.compute: list[dict] = []  # dqpipe.learn.compute.describe of each kind of machine the run ran on
+        self.packages: list[dict] = []  # dqpipe.compute_record.package_versions of each set the run's sessions had
         self.wall_seconds_before = 0.0  # training wall time of earlier sessions, up to the checkpoint resumed
         self.snapshot_seconds = 0.0  # this session's posed-scene collection (sac.aux_snapshots)
         self.last_checkpoint: int | None = None
@@ -371,6 +372,7 @@ class TrainingRun:
             self.best, self.last_validated = state.get("best"), state.get("last_validated")
             self.wall_seconds_before = float(state.get("wall_seconds", 0.0))
             self.compute = list(state.get("compute", []))
+            self.packages = list(state.get("packages", []))  # none in a checkpoint from before they were recorded
             print(f"{self.stage}: resuming from the checkpoint at step {done_steps} of {self.section.steps}")
         elif fine_tuning:
             self.model.load_training_state(str(self.init_model))
@@ -382,6 +384,12 @@ class TrainingRun:
                 print(f"{self.stage}: warning: resumed on another kind of machine ({label(this_session)}; "
                       f"the checkpoint's: {', '.join(map(label, self.compute))}): summary.json's compute names both")
             self.compute.append(this_session)
+        packages = package_versions()
+        if packages not in self.packages:
+            if self.packages:
+                print(f"{self.stage}: warning: resumed with other package versions "
+                      f"({', '.join(package_changes(self.packages[-1], packages))}): summary.json's packages names both")
+            self.packages.append(packages)
         if sac.aux_snapshots and self.model.policy.aux_head is not None:
             self.model.aux_snapshots = self._collect_snapshots(cached_snapshots)
         return done_steps
@@ -514,7 +522,7 @@ class TrainingRun:
             # Every session's time up to its last checkpoint (work a kill threw away is not counted).
             "wall_seconds": round(self._wall_seconds(), 1),
             "resumed_from_step": done_steps, "best": self.best, "fingerprint": self.fingerprint,
-            "compute": merge(self.compute),
+            "compute": merge(self.compute), "packages": merge(self.packages),
         }
         write_json_atomic(self.paths.metrics_dir / "summary.json", summary)
         env.close()
@@ -608,7 +616,7 @@ class TrainingRun:
             write_json_atomic(checkpoint / "state.json", {
                 "fingerprint": self.fingerprint, "steps": step, "episodes": self.episode_count, "best": self.best,
                 "update_pending": update_pending, "last_validated": self.last_validated,
-                "wall_seconds": self._wall_seconds(), "compute": self.compute,
+                "wall_seconds": self._wall_seconds(), "compute": self.compute, "packages": self.packages,
             })
 
 
