@@ -192,7 +192,7 @@ def test_url_without_scheme_is_a_config_error(tmp_path):
 def test_a_commit_that_is_not_a_full_sha_is_refused_before_any_download(tmp_path, commit):
     # Regression: a branch or tag name passed, and fetched whatever the ref pointed at that day.
     assets = AssetsParams(ycb_base_url=YCB_MIRROR_URL, robotiq_base_url=ROBOTIQ_MIRROR_URL, robotiq_commit=commit)
-    with pytest.raises(ConfigError, match="assets.robotiq_commit=.* use the 40-hex-digit sha") as info:
+    with pytest.raises(ConfigError, match="assets.robotiq_commit=.* use the full 40-hex-digit sha in lowercase") as info:
         fetch_all(assets, OBJECTS, tmp_path / "raw", tmp_path / "robotiq", progress=None)
     assert "\n" not in str(info.value)
     assert not (tmp_path / "raw").exists() and not (tmp_path / "robotiq").exists()

@@ -42,10 +42,6 @@ agent,held_out,0,c,0.01,0.01
 """
 
 
-def _groups(runs):
-    return [{"label": g.label, "reward_form": g.reward_form, "runs": g.runs} for g in group_runs(runs)]
-
-
 def test_targets_are_checked_on_the_mean_over_runs_with_each_run_and_its_episodes(tmp_path):
     dirs = write_six_runs(tmp_path / "runs")
     (dirs[0] / "metrics" / "eval_episodes.csv").write_text(EPISODES)  # dq seed 1
@@ -53,8 +49,8 @@ def test_targets_are_checked_on_the_mean_over_runs_with_each_run_and_its_episode
     path.write_text(TARGETS_YAML)
     targets = read_targets(path)
     assert targets[0] == Target("eq9", "dq", "linear_error_m", "at_most", 0.25, 3)
-    results = check_targets(targets, _groups([load_run(d) for d in dirs]))
-    by = {(r["reward"], r["measure"]): r for r in results}
+    results = check_targets(targets, group_runs([load_run(d) for d in dirs]))
+    by = {(r["reward"], r["measure"]): r for r in results if r["reward_form"] == "eq9"}
     # By hand (test_report's six runs): DQ linear 0.1/0.2/0.3 -> 0.2, angle 0.5/0.7/0.9 -> 0.7, grasp 0.5/0.75/1 ->
     # 0.75; each run's wall time 100 + 100 (training summaries) + 12.5 (evaluation) = 212.5 s.
     assert by["dq", "linear_error_m"]["mean"] == pytest.approx(0.2) and by["dq", "linear_error_m"]["met"]
@@ -67,8 +63,10 @@ def test_targets_are_checked_on_the_mean_over_runs_with_each_run_and_its_episode
     assert [r["episodes_within"] for r in by["dq", "linear_error_m"]["runs"]] == [(3, 4), None, None]
     assert by["dq", "angle_error_rad"]["runs"][0]["episodes_within"] == (4, 4)  # 0.05, 0.20, 0.01, 0.50 <= 0.6
     assert by["euler", "linear_error_m"]["mean"] == pytest.approx(0.75) and not by["euler", "linear_error_m"]["met"]
-    # A target whose reward form has no runs here is not reported as met or missed.
-    assert not any(r["configuration"].startswith("progress") for r in results)
+    assert by["dq", "linear_error_m"]["enough_runs"] and not by["euler", "linear_error_m"]["enough_runs"]  # 3 of 5
+    # A target whose reward form has no runs here is one row that says so (review: it vanished without a trace).
+    [unmatched] = [r for r in results if r["reward_form"] == "progress"]
+    assert unmatched["configuration"] is None and unmatched["runs"] == [] and not unmatched["met"]
 
     text = "\n".join(targets_markdown(results))
     # One run's count alone would read as the configuration's: a count is shown only where every run has one.
@@ -77,6 +75,49 @@ def test_targets_are_checked_on_the_mean_over_runs_with_each_run_and_its_episode
     assert "| DQ wall time of one run ≤ 300 s | eq9 | 3 | 212 |" in text
     assert "| Euler linear error ≤ 0.050 m | eq9 | 3 of 5 | 0.750 |" in text
     assert "**missed** (on 3 of the 5 runs it asks for)" in text
+    assert "| DQ linear error ≤ 0.020 m | progress: none here | 0 of 1 | n/a | — | — | no runs |" in text
+
+
+def test_a_run_without_a_recorded_time_is_not_measured_rather_than_counted_as_zero(tmp_path):
+    """Review: a training summary without ``wall_seconds`` (code before a357cde) added 0 s, so a wall-time target of
+    300 s was "met" on the evaluation's 12.5 s alone."""
+    dirs = write_six_runs(tmp_path / "runs")
+    for d in dirs:
+        summary = d / "metrics" / "pretrain" / "summary.json"
+        summary.write_text(json.dumps({k: v for k, v in json.loads(summary.read_text()).items()
+                                       if not k.startswith("wall_seconds")}))
+    path = tmp_path / "targets.yaml"
+    path.write_text("- {reward_form: eq9, reward: dq, seeds: 3, measures: {wall_time_s: {at_most: 300}}}\n")
+    [result] = check_targets(read_targets(path), group_runs([load_run(d) for d in dirs]))
+    assert result["runs"] == [] and not result["met"] and result["runs_of_reward"] == 3
+    assert "| not measured: its runs do not record it |" in "\n".join(targets_markdown([result]))
+    # table.csv keeps its documented partial sum (what is recorded).
+    from dqpipe.report.aggregate import run_table_row
+    assert run_table_row(dirs[0])["wall_time_s"] == pytest.approx(100.0 + 12.5)
+
+
+def test_experiments_from_dvc_exp_show_carry_their_wall_time():
+    """Review: runs read from `dvc exp show --json` had no wall time, so every target of it read "no runs"."""
+    from dqpipe.report.inputs import runs_from_exp_show
+    summary = {"steps": 100, "wall_seconds": 1000.0}
+    metrics = {"metrics/eval.json": {"data": {"reward": "dq", "seed": 1, "wall_seconds": 20.0,
+                                              "reach": {"linear_error_m": {"mean": 0.1}}}},
+               "metrics/pretrain/summary.json": {"data": summary}, "metrics/finetune/summary.json": {"data": summary}}
+    [run] = runs_from_exp_show([{"rev": "a" * 40, "data": {"metrics": metrics, "params": {}}, "experiments": None}])
+    assert run.wall_time_s == pytest.approx(2020.0)
+
+
+def test_a_damaged_episodes_file_is_one_line_and_no_output_is_written(tmp_path, capsys):
+    """Review: a row cut short raised a bare TypeError, after the figures were drawn (a half-written output)."""
+    dirs = write_six_runs(tmp_path / "runs")
+    (dirs[0] / "metrics" / "eval_episodes.csv").write_text(EPISODES.replace("agent,train,2,b,0.30,0.01", "agent,train,2,b"))
+    path = tmp_path / "targets.yaml"
+    path.write_text(TARGETS_YAML)
+    out = tmp_path / "aggregate"
+    assert main(["aggregate", "--runs", *map(str, dirs), "--out", str(out), "--targets", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "eval_episodes.csv line 4, column 'linear_error_m': None is not a number" in err and err.count("\n") == 1
+    assert not out.exists()
 
 
 def test_episodes_within_are_shown_where_every_run_has_its_episodes(tmp_path):
@@ -85,7 +126,7 @@ def test_episodes_within_are_shown_where_every_run_has_its_episodes(tmp_path):
         (d / "metrics" / "eval_episodes.csv").write_text(EPISODES)
     path = tmp_path / "targets.yaml"
     path.write_text("- {reward_form: eq9, reward: dq, seeds: 3, measures: {angle_error_rad: {at_most: 0.1}}}\n")
-    [result] = check_targets(read_targets(path), _groups([load_run(d) for d in dirs]))
+    [result] = check_targets(read_targets(path), group_runs([load_run(d) for d in dirs]))
     assert "| 2/4, 2/4, 2/4 |" in "\n".join(targets_markdown([result]))  # 0.05 and 0.01 rad <= 0.1
 
 
@@ -98,7 +139,7 @@ def test_the_aggregate_cli_writes_the_targets_into_the_report_and_its_json(tmp_p
     text = (out / "report.md").read_text()
     assert text.index("## Verdict") < text.index("## Targets") < text.index("## Configuration: eq9")
     checked = json.loads((out / "aggregate.json").read_text())["targets"]
-    assert len(checked) == 5 and checked[0]["measure"] == "linear_error_m" and checked[0]["met"] is True
+    assert len(checked) == 6 and checked[0]["measure"] == "linear_error_m" and checked[0]["met"] is True
     # Without --targets the report has no such section.
     assert main(["aggregate", "--runs", *map(str, dirs), "--out", str(tmp_path / "plain")]) == 0
     assert "## Targets" not in (tmp_path / "plain" / "report.md").read_text()
@@ -118,6 +159,7 @@ def test_the_aggregate_cli_writes_the_targets_into_the_report_and_its_json(tmp_p
     ("- {reward_form: eq9, reward: dq, measures: {linear_error_m: {below: 0.1}}}\n", "is not one bound"),
     ("- {reward_form: eq9, reward: dq, measures: {linear_error_m: {at_most: small}}}\n", "is not one bound"),
     ("- {reward_form: eq9, reward: dq, measures: {linear_error_m: 0.1}}\n", "is not one bound"),
+    ("- {reward_form: eq9, reward: dq, split: train, measures: {wall_time_s: {at_most: 1}}}\n", "of no split"),
     ("- [unclosed\n", "is not valid YAML"),
 ])
 def test_a_bad_targets_file_is_one_line_that_names_the_fix_before_any_run_is_read(tmp_path, capsys, content, message):

@@ -138,7 +138,7 @@ class ReachEnv(gym.Env):
         self.world = World.from_scene(self.scene)
         self.table_id = self.world.add_table()
         self.robot = Robot(self.world, self._scene_dir, self.scene, self.cfg)
-        self.world.add_ground()  # after the robot, so its body ids are those of a world without the ground
+        self.world.add_ground()  # after the table and the robot, which keep the body ids they had without it
         self.task = ReachTask(
             self.world, self.catalogue, self.cfg, self.params.reward_params, measure=self._measure,
             reward_fn=self._reward_fn, table_top_base_z_m=self.robot.table_top_base_z_m,

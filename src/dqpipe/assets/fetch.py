@@ -72,7 +72,7 @@ def _check_commit(commit: str) -> str:
     # Also the archive's file and folder name, so nothing but hex digits reaches a path.
     if not _COMMIT_RE.fullmatch(commit):
         raise ConfigError(
-            f"assets.robotiq_commit={commit!r} is not a commit id: use the 40-hex-digit sha, "
+            f"assets.robotiq_commit={commit!r} is not a commit id: use the full 40-hex-digit sha in lowercase, "
             f"e.g. 45196f6558fe8ba9d89bc8a105396c68c3e7e892"
         )
     return commit

@@ -272,8 +272,10 @@ def build_aggregate(runs: Sequence[RunMetrics], out_dir: Path, *, smoothing_wind
                               "or leave out --videos")
         videos = [os.path.relpath(v, out_dir) for v in sorted(Path(videos_dir).rglob("*.gif"))]
     groups = []
+    configurations = group_runs(runs)
+    checked = check_targets(targets, configurations)  # reads episode files: fails, if it does, before any output
     with atomic_dir(out_dir / figures_subdir) as figures:
-        for number, group in enumerate(group_runs(runs), start=1):
+        for number, group in enumerate(configurations, start=1):
             # Numbered file names: a label can be long (every param that sets a group apart).
             names = {k: f"{Path(v).stem}_{number}_{group.reward_form}.png" for k, v in FIGURES.items()}
             table = aggregate_table_iii(group.runs, "train")
@@ -293,7 +295,6 @@ def build_aggregate(runs: Sequence[RunMetrics], out_dir: Path, *, smoothing_wind
                            "runs": group.runs, "train": table, "held_out": aggregate_table_iii(group.runs, "held_out"),
                            "comparison": compare_rewards(group.runs, "train"),
                            "comparison_held_out": compare_rewards(group.runs, "held_out"), "figures": drawn})
-    checked = check_targets(targets, groups)
     write_json_atomic(out_dir / "aggregate.json", _json_numbers({
         "configurations": [{**{k: v for k, v in g.items() if k != "runs"},
                             "runs": [{"name": r.name, "reward": r.reward, "seed": r.seed, "revision": r.revision}
@@ -371,7 +372,7 @@ def run_table_row(run_dir: Path) -> dict:
         "pretrain_final_validation_linear_error_m": float(validation["linear_error_m"][-1]),
         # What the wall time was measured on, and what the encoder computed in ("" where not recorded).
         **_compute_columns(summaries),
-        "wall_time_s": round(run_wall_time_s(summaries, metrics), 1),
+        "wall_time_s": round(run_wall_time_s(summaries, metrics, partial=True), 1),
     }
 
 

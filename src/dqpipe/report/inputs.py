@@ -101,8 +101,10 @@ def read_json(path: Path, stage: str) -> dict:
         raise AssetError(f"{path} is not valid JSON: re-run `dvc repro {stage}`") from None
 
 
-def read_csv_columns(path: Path, stage: str, numeric: Sequence[str]) -> dict[str, np.ndarray]:
-    """The ``numeric`` columns of a metrics CSV as float arrays (empty arrays for a header-only file)."""
+def read_csv_columns(path: Path, stage: str, numeric: Sequence[str],
+                     where: Mapping[str, str] | None = None) -> dict[str, np.ndarray]:
+    """The ``numeric`` columns of a metrics CSV as float arrays (empty arrays for a header-only file), of the rows
+    whose ``where`` columns hold the given text (every row without ``where``)."""
     path = Path(path)
     try:
         with path.open(newline="") as handle:
@@ -113,16 +115,17 @@ def read_csv_columns(path: Path, stage: str, numeric: Sequence[str]) -> dict[str
         raise missing_file(path, stage) from None
     except (UnicodeDecodeError, csv.Error):
         raise AssetError(f"{path} is not a readable CSV: re-run `dvc repro {stage}` (or restore the file)") from None
-    absent = [c for c in numeric if c not in header]
+    absent = [c for c in (*numeric, *(where or {})) if c not in header]
     if absent:
         raise AssetError(f"{path} has no column {absent[0]!r}: re-run `dvc repro {stage}`")
+    # Line numbers stay the file's: line i + 2 (the header is line 1; the stages write no multi-line cells).
+    rows = [(i, row) for i, row in enumerate(rows) if all(row[c] == v for c, v in (where or {}).items())]
     columns = {c: np.empty(len(rows), dtype=np.float64) for c in numeric}
-    for i, row in enumerate(rows):
+    for j, (i, row) in enumerate(rows):
         for c in numeric:
             try:
-                columns[c][i] = float(row[c])
+                columns[c][j] = float(row[c])
             except (TypeError, ValueError):  # TypeError: a row cut short (the cell is None)
-                # Line i + 2: the header is line 1 (the stages write no multi-line cells).
                 raise AssetError(f"{path} line {i + 2}, column {c!r}: {row[c]!r} is not a number: re-run "
                                  f"`dvc repro {stage}` (or restore the file)") from None
     return columns
@@ -189,7 +192,7 @@ class RunMetrics:
     """What computed the run (:mod:`dqpipe.learn.compute`: device, precision, processor, ...), its training stages'
     ``summary.json`` records merged; None where the code predates the record."""
     wall_time_s: float | None = None
-    """:func:`run_wall_time_s` of a run folder (seconds); None for an experiment (no training summaries)."""
+    """:func:`run_wall_time_s` (seconds; None where a stage's time is not recorded)."""
     metrics_dir: Path | None = None
     """The run's ``metrics/`` folder where it was read from one (its ``eval_episodes.csv``: every episode's row)."""
 
@@ -203,11 +206,17 @@ def run_compute(summaries: Sequence[Mapping | None]) -> dict | None:
     return merge(records) if records else None
 
 
-def run_wall_time_s(summaries: Sequence[Mapping | None], metrics: Mapping) -> float:
-    """A run's wall time in seconds: its training stages' (every session's, where recorded: else the last session's)
-    plus its evaluation's."""
-    training = sum(float(s.get("wall_seconds", s.get("wall_seconds_this_session", 0.0))) for s in summaries if s)
-    return training + float(metrics.get("wall_seconds", 0.0))
+def run_wall_time_s(summaries: Sequence[Mapping | None], metrics: Mapping, *, partial: bool = False) -> float | None:
+    """A run's wall time in seconds: its training stages' (every session's) plus its evaluation's; None where one of
+    them is not recorded (code before a357cde: no ``wall_seconds``), so that a missing time never counts as 0 s.
+    ``partial``: the sum of what is recorded instead (a stage's last session where only that is), as ``table.csv``
+    documents it."""
+    if partial:
+        training = sum(float(s.get("wall_seconds", s.get("wall_seconds_this_session", 0.0))) for s in summaries if s)
+        return training + float(metrics.get("wall_seconds", 0.0))
+    if any(not s or "wall_seconds" not in s for s in summaries) or "wall_seconds" not in metrics:
+        return None
+    return sum(float(s["wall_seconds"]) for s in summaries) + float(metrics["wall_seconds"])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -330,8 +339,9 @@ def runs_from_exp_show(exp_show: Sequence[Mapping], eval_path: str = "metrics/ev
             continue
         rev = str(entry.get("rev", "?"))
         name = entry.get("name") or (rev[:7] if len(rev) == 40 else rev)
+        summaries = [_file_data(data.get("metrics"), p) for p in TRAINING_SUMMARIES]
         runs.append(RunMetrics(name=name, reward=reward, seed=metrics.get("seed", params.get("seed")), eval=metrics,
                                reward_form=metrics.get("reward_form", params.get("reward_form", "eq9")), params=params,
-                               revision=entry.get("baseline"),
-                               compute=run_compute([_file_data(data.get("metrics"), p) for p in TRAINING_SUMMARIES])))
+                               revision=entry.get("baseline"), compute=run_compute(summaries),
+                               wall_time_s=run_wall_time_s(summaries, metrics)))
     return runs

@@ -18,7 +18,6 @@ meets the bound, and for an error how many of each run's episodes meet it (its s
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import math
 from collections.abc import Mapping, Sequence
@@ -28,7 +27,8 @@ import numpy as np
 
 from dqpipe.config import REWARDS, REWARD_FORMS, REWARD_LABELS, load_yaml
 from dqpipe.errors import ConfigError
-from dqpipe.report.inputs import RunMetrics
+from dqpipe.report.configurations import ConfigurationGroup
+from dqpipe.report.inputs import RunMetrics, read_csv_columns
 from dqpipe.report.markdown import _table
 from dqpipe.report.statistics import agent_value
 
@@ -92,6 +92,8 @@ def read_targets(path: str | Path) -> tuple[Target, ...]:
         for measure, bound in measures.items():
             if measure not in MEASURES:
                 raise ConfigError(f"{where}: measure {measure!r} is not one of {', '.join(MEASURES)}")
+            if measure == "wall_time_s" and "split" in entry:
+                raise ConfigError(f"{where}: wall_time_s is the whole run's, of no split: put it in an entry without split")
             if (not isinstance(bound, Mapping) or len(bound) != 1 or next(iter(bound)) not in BOUNDS
                     or not _number(next(iter(bound.values())))):
                 raise ConfigError(f"{where}: {measure}: {bound!r} is not one bound: write {{at_most: NUMBER}} or "
@@ -115,37 +117,43 @@ def run_value(run: RunMetrics, target: Target) -> float | None:
 
 def episodes_within(run: RunMetrics, target: Target) -> tuple[int, int] | None:
     """(episodes that meet ``target``'s bound, episodes) of the run's agent on the target's split, from its
-    ``eval_episodes.csv``; None for a measure with no per-episode value, or a run without the file."""
+    ``eval_episodes.csv``; None for a measure with no per-episode value, or a run without the file. A damaged file
+    is an AssetError naming it and its line."""
     if target.measure not in EPISODE_MEASURES or run.metrics_dir is None:
         return None
     path = run.metrics_dir / "eval_episodes.csv"
     if not path.is_file():
         return None
-    with path.open(newline="") as f:
-        values = [float(row[target.measure]) for row in csv.DictReader(f)
-                  if row.get("policy") == "agent" and row.get("split") == target.split]
-    return (sum(target.met_by(v) for v in values), len(values)) if values else None
+    values = read_csv_columns(path, "evaluate", (target.measure,),
+                              where={"policy": "agent", "split": target.split})[target.measure]
+    return (sum(target.met_by(float(v)) for v in values), len(values)) if len(values) else None
 
 
-def check_targets(targets: Sequence[Target], groups: Sequence[Mapping]) -> list[dict]:
-    """Each target against each configuration group (``{"label", "reward_form", "runs"}``) of its reward form that
-    has runs of its reward: the mean over those runs with a value, each run's value, whether the mean meets it."""
+def check_targets(targets: Sequence[Target], groups: Sequence[ConfigurationGroup]) -> list[dict]:
+    """Each target against each configuration group of its reward form that has runs of its reward: the mean over
+    those runs with a value, each run's value, whether the mean meets the bound (``met``) and whether it stands on
+    as many runs as the target asks for (``enough_runs``). A target that no group has runs for is one result
+    with no runs (``configuration`` None), so that it is never silently left out."""
     results = []
     for target in targets:
+        found = []
         for group in groups:
-            if group["reward_form"] != target.reward_form:
+            runs = [r for r in group.runs if r.reward == target.reward]
+            if group.reward_form != target.reward_form or not runs:
                 continue
-            runs = [r for r in group["runs"] if r.reward == target.reward]
             measured = [(r, v) for r in runs for v in [run_value(r, target)] if v is not None]
-            if not runs:
-                continue
             mean = float(np.mean([v for _, v in measured])) if measured else math.nan
-            results.append({
-                "configuration": group["label"], "reward": target.reward, "split": target.split,
-                "measure": target.measure, "bound": target.bound, "value": target.value, "seeds_asked": target.seeds,
+            found.append({
+                "configuration": group.label, "runs_of_reward": len(runs),
                 "runs": [{"name": r.name, "seed": r.seed, "value": v, "episodes_within": episodes_within(r, target)}
                          for r, v in measured],
-                "mean": mean, "met": bool(measured) and target.met_by(mean)})
+                "mean": mean, "met": bool(measured) and target.met_by(mean),
+                "enough_runs": len(measured) >= target.seeds})
+        for result in found or [{"configuration": None, "runs_of_reward": 0, "runs": [], "mean": math.nan,
+                                 "met": False, "enough_runs": False}]:
+            results.append({"reward": target.reward, "reward_form": target.reward_form, "split": target.split,
+                            "measure": target.measure, "bound": target.bound, "value": target.value,
+                            "seeds_asked": target.seeds, **result})
     return results
 
 
@@ -172,10 +180,14 @@ def targets_markdown(results: Sequence[Mapping]) -> list[str]:
         each = ", ".join(f"{_figure(r['measure'], run['value'])} (seed {run['seed']})" for run in r["runs"]) or "—"
         within = [run["episodes_within"] for run in r["runs"]]
         within_text = ", ".join(f"{k}/{m}" for k, m in within) if within and all(within) else "—"
-        verdict = "no runs" if not n else ("met" if r["met"] else "**missed**")
-        if n and n < r["seeds_asked"]:
-            verdict += f" (on {n} of the {r['seeds_asked']} runs it asks for)"
-        rows.append([target, r["configuration"], runs, _figure(r["measure"], r["mean"]), each, within_text, verdict])
+        if not n:  # no run of it here, or runs that do not record the measure (a wall time before a357cde)
+            verdict = "not measured: its runs do not record it" if r["runs_of_reward"] else "no runs"
+        else:
+            verdict = "met" if r["met"] else "**missed**"
+            if not r["enough_runs"]:
+                verdict += f" (on {n} of the {r['seeds_asked']} runs it asks for)"
+        configuration = r["configuration"] or f"{r['reward_form']}: none here"
+        rows.append([target, configuration, runs, _figure(r["measure"], r["mean"]), each, within_text, verdict])
     return ["## Targets", "",
             "Each target bounds the mean over a configuration's runs of one reward; \"episodes within\" counts each "
             "run's evaluation episodes that meet the bound themselves (the spread a mean hides).", "",
