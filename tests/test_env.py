@@ -155,6 +155,24 @@ def test_table_contact_is_counted_and_never_ends_the_episode(make_env):
     assert info["episode_events"]["table_contacts"] == contacts
 
 
+@pytest.mark.parametrize("reach_object", ["static", "dynamic"])
+def test_touching_the_object_is_counted(make_env, reach_object):
+    """Under reach_object: static the object cannot give way to a hand that presses on it, as a real one would: the
+    episode rows count such touches (``object_contacts``), so a grasp that followed one can be told apart."""
+    down = np.array([0, 0, -1, 0, 0, 0], dtype=np.float32)
+    counts = {}
+    for where, spawn_xy in (("under the hand", (0.0, -0.45)), ("far from it", (0.3, -0.45))):
+        env = make_env(min_tcp_height_m=-0.2, max_steps=20, reach_object=reach_object)
+        env.reset(seed=0, options={"episode": EpisodeSpec("061_foam_brick", spawn_xy, 0.0)})
+        touches = 0
+        for _ in range(20):
+            *_, info = env.step(down)
+            touches += info["object_contact"]
+        assert info["episode_events"]["object_contacts"] == touches
+        counts[where] = touches
+    assert counts["under the hand"] > 0 and counts["far from it"] == 0
+
+
 def test_the_tcp_floor_keeps_the_open_fingers_off_the_table(make_env, small_params):
     """env.min_tcp_height_m is a floor for the TCP that the open fingers clear: driven straight down, the hand
     stops at the floor without touching the table (they reach about 30 mm below the TCP:

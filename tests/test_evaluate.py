@@ -121,6 +121,7 @@ def test_evaluation_writes_every_documented_key(tiny_model, scene_assets, tmp_pa
         assert np.isfinite(section["reach"]["angle_error_rad"]["mean"])
         assert 0.0 <= section["reach"]["success_20mm"] <= 1.0
         assert 0.0 <= section["grasp"]["success_rate"] <= 1.0
+        assert 0.0 <= section["reach"]["object_touched"] <= 1.0
         assert {"mean", "ci95_low", "ci95_high", "std", "n"} <= set(section["reach"]["linear_error_m"])
     assert set(per_object["train"]["agent"]) == {"061_foam_brick"}
     assert set(per_object["held_out"]["oracle"]) == {"005_tomato_soup_can"}
@@ -132,6 +133,7 @@ def test_evaluation_writes_every_documented_key(tiny_model, scene_assets, tmp_pa
     with path.open() as handle:
         table = list(csv.DictReader(handle))
     assert {"policy", "split", "episode_seed", "object_id", "linear_error_m", "angle_error_rad", "euler_error_rad",
+            "table_contacts", "object_contacts",
             "angle_error_equivalent_rad", "target_switch_margin_rad", "tcp_x_m", "tcp_qw", "target_z_m", "target_qx",
             "success_20mm", "grasp_success"} <= set(table[0])
     for section in sections:
@@ -412,3 +414,11 @@ def test_the_interval_is_scipy_s_t_interval_to_the_bit(values, confidence):
     n = len(values)
     half = float(stats.t.ppf(0.5 + confidence / 2, n - 1) * np.std(values, ddof=1) / np.sqrt(n))
     assert summary["ci95_high"] == summary["mean"] + half and summary["ci95_low"] == summary["mean"] - half
+
+
+def test_the_share_of_reaches_that_touched_the_object_is_summarised_where_the_rows_count_them():
+    from dqpipe.stats import summarize_reach
+    row = {"linear_error_m": 0.1, "angle_error_rad": 0.2, "euler_error_rad": 0.3, "return": 1.0, "success_20mm": False}
+    rows = [{**row, "object_contacts": n} for n in (0, 3, 0, 1)]
+    assert summarize_reach(rows)["object_touched"] == 0.5  # 2 of 4 episodes touched it, however often
+    assert "object_touched" not in summarize_reach([row, row])  # episode tables from before it was counted

@@ -25,7 +25,7 @@ Reward: ``reward`` (the representation, ``dq`` | ``euler``) in form ``reward_for
 ``progress``), see :mod:`dqpipe.rewards`.
 
 Episode end: truncated after ``max_steps`` steps, never terminated. Contacts are counted in the
-info instead (``table_contact``, ``object_knocked_over``): an early end would forfeit the rest of the
+info instead (``table_contact``, ``object_contact``, ``object_knocked_over``): an early end would forfeit the rest of the
 episode's rewards and entropy bonus, and under Eq. 9 it would be an escape. With ``reach_object:
 static`` the object is held in place while reaching (the authors' objects weighed 50 kg), and
 :meth:`ReachTask.release_object` gives it back its mass for the grasp; nothing can knock it over then, so
@@ -191,11 +191,13 @@ class ReachEnv(gym.Env):
         goal_position = self.robot.apply_action(action)
         tcp_position, tcp_quat = self.robot.tcp_pose()
         table_contact = self.robot.touches(self.table_id)
+        object_contact = self.robot.touches(self.task.object_body)
         reward, error, knocked_over, truncated = self.task.step(
-            tcp_position, tcp_quat, table_contact=table_contact, ik_failed=goal_position is None)
+            tcp_position, tcp_quat, table_contact=table_contact, ik_failed=goal_position is None,
+            object_contact=object_contact)
         info = self._info(tcp_position, tcp_quat, error)
-        info.update(ik_failed=goal_position is None, table_contact=table_contact, object_knocked_over=knocked_over,
-                    goal_position=goal_position, episode_events=dict(self.task.events))
+        info.update(ik_failed=goal_position is None, table_contact=table_contact, object_contact=object_contact,
+                    object_knocked_over=knocked_over, goal_position=goal_position, episode_events=dict(self.task.events))
         return self._observation(tcp_position, tcp_quat), reward, False, truncated, info
 
     def render(self):

@@ -51,6 +51,9 @@ def summarize_reach(rows: Sequence[dict]) -> dict:
     summary = {key: interval([r[key] for r in rows]) for key in keys}
     for key in sorted({k for r in rows for k in r if k.startswith("success_")}):
         summary[key] = rate([r[key] for r in rows])
+    if rows and all("object_contacts" in r for r in rows):
+        # Episodes whose reach touched the object: under reach_object: static it did not give way, as a real one would.
+        summary["object_touched"] = rate([r["object_contacts"] > 0 for r in rows])
     return summary
 
 

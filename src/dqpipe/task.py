@@ -285,7 +285,7 @@ class ReachTask:
         home yaw, fixed for the episode (``target_quat_xyzw`` itself in that mode)."""
         self.previous_error = None
         self.steps = 0
-        self.events = {"table_contacts": 0, "knock_overs": 0, "ik_failures": 0}
+        self.events = {"table_contacts": 0, "object_contacts": 0, "knock_overs": 0, "ik_failures": 0}
 
     def reset(self, spec: EpisodeSpec, tcp_position, tcp_quat_xyzw):
         """Place ``spec``'s object, compute its grasp target and the starting error; returns the error."""
@@ -295,11 +295,16 @@ class ReachTask:
         self.target_quat_xyzw = self.target_quat_for(tcp_quat_xyzw)
         self.previous_error = self.measure(tcp_position, tcp_quat_xyzw, self.target_position, self.target_quat_xyzw)
         self.steps = 0
-        self.events = {"table_contacts": 0, "knock_overs": 0, "ik_failures": 0}
+        self.events = {"table_contacts": 0, "object_contacts": 0, "knock_overs": 0, "ik_failures": 0}
         return self.previous_error
 
-    def step(self, tcp_position, tcp_quat_xyzw, *, table_contact: bool, ik_failed: bool):
-        """Score a finished step from the TCP pose after it: (reward, error, knocked_over, truncated)."""
+    def step(self, tcp_position, tcp_quat_xyzw, *, table_contact: bool, ik_failed: bool, object_contact: bool = False):
+        """Score a finished step from the TCP pose after it: (reward, error, knocked_over, truncated).
+
+        ``object_contact``: the arm or hand touched the object in this step. Counted (``events["object_contacts"]``),
+        never rewarded: under ``reach_object: static`` such a touch pushes against an object that cannot move, which
+        a real one would have been pushed by, so the grasp that follows may start from a pose reality would not give.
+        """
         self.steps += 1
         if self.cfg.reach_object == "dynamic":
             # The arm can push a free object: the target is the grasp of where it is now. Regression: it stayed
@@ -312,6 +317,7 @@ class ReachTask:
         self.previous_error = error
         knocked_over = self.knocked_over()
         self.events["table_contacts"] += table_contact
+        self.events["object_contacts"] += object_contact
         self.events["knock_overs"] += knocked_over
         self.events["ik_failures"] += ik_failed
         return float(reward), error, knocked_over, self.steps >= self.cfg.max_steps

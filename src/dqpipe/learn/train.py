@@ -78,8 +78,8 @@ from dqpipe.workers import job_executor, start_fork_server, worker_count
 STAGES = ("pretrain", "finetune")
 SNAPSHOT_STREAM = 13  # the posed scenes' seeds: apart from the training, validation and evaluation episodes
 FINETUNE_STREAM = 17  # fine-tuning's agent and env seed: apart from pre-training's
-EPISODE_FIELDS = ("step", "episode", "return", "length", "object_id", "table_contacts", "knock_overs", "ik_failures",
-                  "linear_error_m", "angle_error_rad")
+EPISODE_FIELDS = ("step", "episode", "return", "length", "object_id", "table_contacts", "object_contacts", "knock_overs",
+                  "ik_failures", "linear_error_m", "angle_error_rad")
 
 
 def stage_seed(seed: int, stage: str) -> int:
