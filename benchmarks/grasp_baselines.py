@@ -3,7 +3,8 @@
 The evaluate stage's own lists (``evaluate.episodes`` per split, ``evaluate.episode_seed``) of the training and the
 held-out objects; each episode reaches with the policy, then runs the grasp task (``evaluate.grasp``: close until
 contact, lift home, nothing falls). Beside each success rate its Wilson 95 % interval, and the objects that
-left the table (``grasp_lift_m`` below ``--drop-m``: they land on the ground, ``scene.ground_z_m``).
+left the table (``grasp_lift_m`` below ``--drop-m``: they land on the ground, ``scene.ground_z_m``), and the reaches
+that touched the object (``object_contacts``) with the grasp successes after them.
 No agent and no reward: the figures measure the scene, the gripper and the grasp check. Run from the repository
 root after `dvc repro scene` (one process, about 4 s an episode on a 2-core machine):
     python benchmarks/grasp_baselines.py [--episodes N] [--set KEY=VALUE ...] [--out FILE]
@@ -25,8 +26,12 @@ ROOT = Path(__file__).resolve().parents[1]
 def grasp_summary(rows: list[dict], drop_m: float) -> dict:
     successes = sum(bool(row["grasp_success"]) for row in rows)
     low, high = wilson_interval(successes / len(rows), len(rows))
+    # The reaches that touched the object (under reach_object: static it did not give way), and the grasps after them.
+    touched = [row for row in rows if row["object_contacts"] > 0]
     return {"episodes": len(rows), "grasp_success": successes / len(rows), "wilson95": [round(low, 3), round(high, 3)],
             "off_the_table": sum(row["grasp_lift_m"] < -drop_m for row in rows),
+            "reach_touched_object": len(touched),
+            "grasp_successes_after_a_touch": sum(bool(row["grasp_success"]) for row in touched),
             "successes": [int(bool(row["grasp_success"])) for row in rows]}
 
 

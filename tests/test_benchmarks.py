@@ -408,4 +408,5 @@ def test_grasp_baselines_prints_each_split_s_blind_and_oracle_grasps_with_their_
         assert summary["episodes"] == 2 and len(summary["successes"]) == 2
         low, high = summary["wilson95"]
         assert 0.0 <= low <= summary["grasp_success"] <= high <= 1.0
+        assert 0 <= summary["grasp_successes_after_a_touch"] <= summary["reach_touched_object"] <= 2
     assert report["splits"]["train"]["oracle"]["off_the_table"] == 0
