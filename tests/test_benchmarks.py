@@ -408,5 +408,16 @@ def test_grasp_baselines_prints_each_split_s_blind_and_oracle_grasps_with_their_
         assert summary["episodes"] == 2 and len(summary["successes"]) == 2
         low, high = summary["wilson95"]
         assert 0.0 <= low <= summary["grasp_success"] <= high <= 1.0
-        assert 0 <= summary["grasp_successes_after_a_touch"] <= summary["reach_touched_object"] <= 2
     assert report["splits"]["train"]["oracle"]["off_the_table"] == 0
+
+
+def test_grasp_baselines_count_the_reaches_that_touched_the_object_and_the_grasps_after_them():
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("grasp_baselines", ROOT / "benchmarks" / "grasp_baselines.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    rows = [{"grasp_success": success, "grasp_lift_m": lift, "object_contacts": touches}
+            for success, lift, touches in ((True, 0.1, 0), (True, 0.1, 4), (False, -0.72, 1), (False, 0.0, 0))]
+    summary = module.grasp_summary(rows, drop_m=0.5)
+    assert (summary["reach_touched_object"], summary["grasp_successes_after_a_touch"], summary["off_the_table"]) == (2, 1, 1)
+    assert summary["grasp_success"] == 0.5 and summary["successes"] == [1, 1, 0, 0]

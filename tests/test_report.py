@@ -849,8 +849,10 @@ def test_a_run_s_malformed_params_yaml_is_one_line_naming_it(tmp_path, capsys, t
     assert f"{run}/params.yaml" in err and "restore it from git" in err and not out.exists()
 
 
-@pytest.mark.parametrize("row, bad", [("30,3,abc,10,x,0,0,0,0.3,0.5", "'abc'"), ("30,3", "None")])
-def test_a_non_numeric_metrics_cell_is_one_line_naming_the_file_line_and_column(tmp_path, row, bad):
+@pytest.mark.parametrize("row, problem", [("30,3,abc,10,x,0,0,0,0.3,0.5", "line 4, column 'return': 'abc' is not a number"),
+                                          ("30,3", "line 4 has fewer cells than its header"),
+                                          ("30,3,1.0,10,x,0,0,0,0.3,0.5,40,4", "line 4 has more cells than its header")])
+def test_a_non_numeric_metrics_cell_is_one_line_naming_the_file_line_and_column(tmp_path, row, problem):
     run = write_run(tmp_path / "run")
     episodes = run / "metrics" / "pretrain" / "episodes.csv"
     lines = episodes.read_text().splitlines()
@@ -859,7 +861,7 @@ def test_a_non_numeric_metrics_cell_is_one_line_naming_the_file_line_and_column(
     with pytest.raises(AssetError) as info:
         read_training_curve(run / "metrics")
     message = str(info.value)
-    assert "\n" not in message and f"{episodes} line 4, column 'return': {bad} is not a number" in message
+    assert "\n" not in message and f"{episodes} {problem}" in message
     assert "dvc repro pretrain" in message
 
 

@@ -96,6 +96,41 @@ def test_a_run_without_a_recorded_time_is_not_measured_rather_than_counted_as_ze
     assert run_table_row(dirs[0])["wall_time_s"] == pytest.approx(100.0 + 12.5)
 
 
+def test_a_run_left_out_of_a_target_for_want_of_its_figure_is_said_to_be(tmp_path):
+    """Review: with one DQ run's time not recorded, the row read "2 | 212 | ... | met" as if two runs were all."""
+    dirs = write_six_runs(tmp_path / "runs")
+    summary = dirs[0] / "metrics" / "pretrain" / "summary.json"
+    summary.write_text(json.dumps({k: v for k, v in json.loads(summary.read_text()).items() if not k.startswith("wall")}))
+    path = tmp_path / "targets.yaml"
+    path.write_text("- {reward_form: eq9, reward: dq, seeds: 2, measures: {wall_time_s: {at_most: 300}}}\n")
+    [result] = check_targets(read_targets(path), group_runs([load_run(d) for d in dirs]))
+    assert [r["seed"] for r in result["runs"]] == [2, 3] and result["runs_of_reward"] == 3
+    assert "| eq9 | 2 (1 more not measured) | 212 |" in "\n".join(targets_markdown([result]))
+
+
+def test_the_module_docstring_s_example_is_a_valid_targets_file(tmp_path):
+    import dqpipe.report.targets as targets_module
+    example = targets_module.__doc__.split("::")[1].split("\n\n")[1]
+    path = tmp_path / "example.yaml"
+    path.write_text("\n".join(line[4:] for line in example.splitlines()) + "\n")
+    targets = read_targets(path)
+    assert len(targets) == 5 and {t.split for t in targets} == {"train", "held_out"}
+
+
+@pytest.mark.parametrize("damage, line", [("agent\n", 3), ("agent,train,1,a,0.03,0.20agent,train,2,b,0.30,0.01,x\n", 3)],
+                         ids=["cut-short", "run-together"])
+def test_a_damaged_row_is_refused_even_where_the_filter_would_skip_it(tmp_path, damage, line):
+    """Review: a row cut short before its policy cell failed the policy filter and vanished; one holding two rows ran
+    together was read as the first."""
+    from dqpipe.errors import AssetError
+    from dqpipe.report.inputs import read_csv_columns
+    lines = EPISODES.splitlines(keepends=True)
+    path = tmp_path / "eval_episodes.csv"
+    path.write_text("".join([lines[0], lines[1], damage, *lines[2:]]))
+    with pytest.raises(AssetError, match=f"line {line} has (fewer|more) cells than its header: re-run `dvc repro evaluate`"):
+        read_csv_columns(path, "evaluate", ("linear_error_m",), where={"policy": "agent", "split": "train"})
+
+
 def test_experiments_from_dvc_exp_show_carry_their_wall_time():
     """Review: runs read from `dvc exp show --json` had no wall time, so every target of it read "no runs"."""
     from dqpipe.report.inputs import runs_from_exp_show
@@ -116,7 +151,7 @@ def test_a_damaged_episodes_file_is_one_line_and_no_output_is_written(tmp_path, 
     out = tmp_path / "aggregate"
     assert main(["aggregate", "--runs", *map(str, dirs), "--out", str(out), "--targets", str(path)]) == 2
     err = capsys.readouterr().err
-    assert "eval_episodes.csv line 4, column 'linear_error_m': None is not a number" in err and err.count("\n") == 1
+    assert "eval_episodes.csv line 4 has fewer cells than its header" in err and err.count("\n") == 1
     assert not out.exists()
 
 

@@ -265,7 +265,7 @@ class ReachTask:
     It places the episode's object in the :class:`~dqpipe.sim.world.World` (held static while reaching
     with ``reach_object: static``), computes the grasp target, and from the TCP pose after each step the
     error, the reward (``measure`` × ``reward_fn``, see :mod:`dqpipe.rewards`) and the events counted
-    instead of ending the episode (table contacts, knock-overs, IK refusals). Poses in the robot base
+    instead of ending the episode (table and object contacts, knock-overs, IK refusals). Poses in the robot base
     frame: positions in metres, quaternions (x, y, z, w).
     """
 
@@ -301,9 +301,10 @@ class ReachTask:
     def step(self, tcp_position, tcp_quat_xyzw, *, table_contact: bool, ik_failed: bool, object_contact: bool = False):
         """Score a finished step from the TCP pose after it: (reward, error, knocked_over, truncated).
 
-        ``object_contact``: the arm or hand touched the object in this step. Counted (``events["object_contacts"]``),
-        never rewarded: under ``reach_object: static`` such a touch pushes against an object that cannot move, which
-        a real one would have been pushed by, so the grasp that follows may start from a pose reality would not give.
+        ``object_contact``: the step ended with the arm or hand on the object (as ``table_contact``: the contacts after
+        its last physics substep). Counted (``events["object_contacts"]``), never rewarded: under ``reach_object:
+        static`` such a touch pushes against an object that cannot move, which a real one would have given way to, so
+        the grasp that follows may start from a pose reality would not give.
         """
         self.steps += 1
         if self.cfg.reach_object == "dynamic":

@@ -385,11 +385,11 @@ class TrainingRun:
                       f"the checkpoint's: {', '.join(map(label, self.compute))}): summary.json's compute names both")
             self.compute.append(this_session)
         packages = package_versions()
-        if packages not in self.packages:
-            if self.packages:
-                print(f"{self.stage}: warning: resumed with other package versions "
-                      f"({', '.join(package_changes(self.packages[-1], packages))}): summary.json's packages names both")
-            self.packages.append(packages)
+        if self.packages and packages != self.packages[-1]:  # against the last session's: A, B, then A is a change too
+            print(f"{self.stage}: warning: resumed with other package versions "
+                  f"({', '.join(package_changes(self.packages[-1], packages))}): summary.json's packages names each")
+        if not self.packages or packages != self.packages[-1]:
+            self.packages.append(packages)  # in session order, a set seen before again too (merge shows each once)
         if sac.aux_snapshots and self.model.policy.aux_head is not None:
             self.model.aux_snapshots = self._collect_snapshots(cached_snapshots)
         return done_steps

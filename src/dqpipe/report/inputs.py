@@ -119,6 +119,10 @@ def read_csv_columns(path: Path, stage: str, numeric: Sequence[str],
     if absent:
         raise AssetError(f"{path} has no column {absent[0]!r}: re-run `dvc repro {stage}`")
     # Line numbers stay the file's: line i + 2 (the header is line 1; the stages write no multi-line cells).
+    for i, row in enumerate(rows):
+        if None in row or None in row.values():  # cells past the header's (rows run together), or a row cut short
+            raise AssetError(f"{path} line {i + 2} has {'more' if None in row else 'fewer'} cells than its header: "
+                             f"re-run `dvc repro {stage}` (or restore the file)")
     rows = [(i, row) for i, row in enumerate(rows) if all(row[c] == v for c, v in (where or {}).items())]
     columns = {c: np.empty(len(rows), dtype=np.float64) for c in numeric}
     for j, (i, row) in enumerate(rows):
@@ -192,7 +196,7 @@ class RunMetrics:
     """What computed the run (:mod:`dqpipe.learn.compute`: device, precision, processor, ...), its training stages'
     ``summary.json`` records merged; None where the code predates the record."""
     wall_time_s: float | None = None
-    """:func:`run_wall_time_s` (seconds; None where a stage's time is not recorded)."""
+    """:func:`run_wall_time_s` (seconds; None where a training stage's or the evaluation's time is not recorded)."""
     metrics_dir: Path | None = None
     """The run's ``metrics/`` folder where it was read from one (its ``eval_episodes.csv``: every episode's row)."""
 

@@ -5,12 +5,17 @@ A targets file (YAML) is a list; each entry names the runs it concerns and the b
     - reward_form: progress        # the runs of this reward form ...
       reward: dq                   # ... and this reward (every configuration group that has such runs)
       seeds: 3                     # how many runs the target asks the mean over
-      split: train                 # train (default) or held_out
       measures:
         linear_error_m: {at_most: 0.02}      # metres, the agent's mean over its episodes, then over runs
         angle_error_rad: {at_most: 0.10}     # radians
         grasp_success_rate: {at_least: 0.90}
         wall_time_s: {at_most: 3600}         # seconds: training (every session) plus evaluation
+    - reward_form: progress
+      reward: dq
+      seeds: 3
+      split: held_out              # train (the default) or held_out; wall_time_s is the whole run's, of no split
+      measures:
+        linear_error_m: {at_most: 0.05}
 
 The report writes, per target and configuration, the mean over its runs, each run's value, whether the mean
 meets the bound, and for an error how many of each run's episodes meet it (its spread, which a mean hides).
@@ -177,6 +182,8 @@ def targets_markdown(results: Sequence[Mapping]) -> list[str]:
                  f"{_figure(r['measure'], r['value'])}{' ' + unit if unit else ''}"
         n = len(r["runs"])
         runs = f"{n} of {r['seeds_asked']}" if n < r["seeds_asked"] else str(n)
+        if 0 < n < r["runs_of_reward"]:  # a run without the figure (its time not recorded) is left out, and said so
+            runs += f" ({r['runs_of_reward'] - n} more not measured)"
         each = ", ".join(f"{_figure(r['measure'], run['value'])} (seed {run['seed']})" for run in r["runs"]) or "—"
         within = [run["episodes_within"] for run in r["runs"]]
         within_text = ", ".join(f"{k}/{m}" for k, m in within) if within and all(within) else "—"
