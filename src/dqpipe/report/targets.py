@@ -35,6 +35,7 @@ from dqpipe.errors import ConfigError
 from dqpipe.report.configurations import ConfigurationGroup
 from dqpipe.report.inputs import RunMetrics, read_csv_columns
 from dqpipe.report.markdown import _table
+from dqpipe.report.per_object import SPLITS
 from dqpipe.report.statistics import agent_value
 
 MEASURES = {"linear_error_m": ("linear error", "m"), "angle_error_rad": ("angle error", "rad"),
@@ -43,7 +44,6 @@ MEASURES = {"linear_error_m": ("linear error", "m"), "angle_error_rad": ("angle 
 EPISODE_MEASURES = ("linear_error_m", "angle_error_rad")
 """The measures ``eval_episodes.csv`` holds per episode (columns of the same names)."""
 BOUNDS = {"at_most": "≤", "at_least": "≥"}
-SPLITS = ("train", "held_out")
 
 
 @dataclasses.dataclass(frozen=True)
