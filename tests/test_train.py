@@ -143,21 +143,22 @@ TrainingRun(params, "pretrain", RunPaths(Path({str(tmp_path / 'run')!r}), Path({
     assert this_machine == describe(params.sac)
     [these_packages] = killed_state["packages"]
     assert these_packages == package_versions() and "pybullet" not in this_machine  # a record of their own
-    # The killed session as if it had run on another kind of machine, with an older pybullet: the resumed run must say so.
+    # The checkpoint as if its sessions had run here, then on another kind of machine with an older pybullet: the run
+    # resumed here must say so (regression: it compared with every session's, and this machine was among them).
     other = {**this_machine, "precision": "bf16" if this_machine["precision"] == "fp32" else "fp32", "processor": "Other CPU"}
     older = {**these_packages, "pybullet": "3.0.0"}
-    state.write_text(json.dumps({**killed_state, "compute": [other], "packages": [older]}))
+    state.write_text(json.dumps({**killed_state, "compute": [this_machine, other], "packages": [these_packages, older]}))
     finished = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
     assert finished.returncode == 0, finished.stderr[-2000:]
     assert f"resuming from the checkpoint at step {killed_at}" in finished.stdout
     assert "pretrain: warning: resumed on another kind of machine" in finished.stdout
     summary = json.loads((tmp_path / "metrics" / "summary.json").read_text())
     assert summary["steps"] >= steps and summary["resumed_from_step"] == killed_at
-    assert summary["compute"]["precision"] == f"{other['precision']} | {this_machine['precision']}"
-    assert summary["compute"]["processor"] == f"Other CPU | {this_machine['processor']}"
+    assert summary["compute"]["precision"] == f"{this_machine['precision']} | {other['precision']}"
+    assert summary["compute"]["processor"] == f"{this_machine['processor']} | Other CPU"
     assert f"pretrain: warning: resumed with other package versions (pybullet 3.0.0 → {these_packages['pybullet']})" \
         in finished.stdout
-    assert summary["packages"] == {**these_packages, "pybullet": f"3.0.0 | {these_packages['pybullet']}"}
+    assert summary["packages"] == {**these_packages, "pybullet": f"{these_packages['pybullet']} | 3.0.0"}
     # The run's wall time counts the killed session's up to its checkpoint, not only the resumed one's.
     assert summary["wall_seconds"] == pytest.approx(killed_state["wall_seconds"] + summary["wall_seconds_this_session"], abs=0.2)
     validated = [int(line.split(",")[0]) for line in (tmp_path / "metrics" / "validation.csv").read_text().splitlines()[1:]]

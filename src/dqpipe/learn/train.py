@@ -274,7 +274,7 @@ class TrainingRun:
         self.episode_count = 0
         self.best: dict | None = None
         self.last_validated: int | None = None
-        self.compute: list[dict] = []  # dqpipe.learn.compute.describe of each kind of machine the run ran on
+        self.compute: list[dict] = []  # dqpipe.learn.compute.describe of the machines the run ran on, in session order
         self.packages: list[dict] = []  # dqpipe.compute_record.package_versions of each set the run's sessions had
         self.wall_seconds_before = 0.0  # training wall time of earlier sessions, up to the checkpoint resumed
         self.snapshot_seconds = 0.0  # this session's posed-scene collection (sac.aux_snapshots)
@@ -379,11 +379,12 @@ class TrainingRun:
             if self.init_replay_buffer is not None:
                 self.model.load_replay_buffer(str(self.init_replay_buffer))
         self.resumed = state is not None
-        if this_session not in self.compute:
-            if self.compute:
-                print(f"{self.stage}: warning: resumed on another kind of machine ({label(this_session)}; "
-                      f"the checkpoint's: {', '.join(map(label, self.compute))}): summary.json's compute names both")
-            self.compute.append(this_session)
+        # Against the last session's machine: sessions on A, B, then A again is a change at this resume too.
+        if self.compute and this_session != self.compute[-1]:
+            print(f"{self.stage}: warning: resumed on another kind of machine ({label(this_session)}; "
+                  f"the checkpoint's: {', '.join(map(label, self.compute))}): summary.json's compute names both")
+        if not self.compute or this_session != self.compute[-1]:
+            self.compute.append(this_session)  # in session order (merge shows each kind once)
         packages = package_versions()
         if self.packages and packages != self.packages[-1]:  # against the last session's: A, B, then A is a change too
             print(f"{self.stage}: warning: resumed with other package versions "
