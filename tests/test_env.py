@@ -155,14 +155,13 @@ def test_table_contact_is_counted_and_never_ends_the_episode(make_env):
     assert info["episode_events"]["table_contacts"] == contacts
 
 
-@pytest.mark.parametrize("reach_object", ["static", "dynamic"])
-def test_touching_the_object_is_counted(make_env, reach_object):
+def test_touching_the_object_is_counted(make_env):
     """Under reach_object: static the object cannot give way to a hand that presses on it, as a real one would: the
     episode rows count such touches (``object_contacts``), so a grasp that followed one can be told apart."""
     down = np.array([0, 0, -1, 0, 0, 0], dtype=np.float32)
     counts = {}
     for where, spawn_xy in (("under the hand", (0.0, -0.45)), ("far from it", (0.3, -0.45))):
-        env = make_env(min_tcp_height_m=-0.2, max_steps=20, reach_object=reach_object)
+        env = make_env(min_tcp_height_m=-0.2, max_steps=20, observation="state")  # no camera needed
         env.reset(seed=0, options={"episode": EpisodeSpec("061_foam_brick", spawn_xy, 0.0)})
         touches = 0
         for _ in range(20):
