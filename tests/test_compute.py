@@ -95,3 +95,12 @@ def test_sac_device_cuda_without_cuda_is_refused_not_quietly_the_cpu():
         describe(sac)
     assert compute.resolve_device("auto").type == "cpu" and compute.resolve_device("cpu").type == "cpu"
     assert compute.main(["fp32", "cuda"]) == 2
+
+
+def test_a_session_is_added_where_it_differs_from_the_last_and_the_last_is_returned():
+    from dqpipe.compute_record import add_session
+    records: list[dict] = []
+    assert add_session(records, {"cpu": "A"}) is None and records == [{"cpu": "A"}]  # the first session
+    assert add_session(records, {"cpu": "A"}) is None and records == [{"cpu": "A"}]  # the same again
+    assert add_session(records, {"cpu": "B"}) == {"cpu": "A"}
+    assert add_session(records, {"cpu": "A"}) == {"cpu": "B"} and records == [{"cpu": "A"}, {"cpu": "B"}, {"cpu": "A"}]

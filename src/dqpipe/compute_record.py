@@ -26,6 +26,16 @@ def package_versions(packages: Sequence[str] = RESULT_PACKAGES) -> dict[str, str
     return versions
 
 
+def add_session(records: list[dict], record: dict) -> dict | None:
+    """Append this session's ``record`` to a run's ``records`` (in session order) where it differs from the last
+    session's; return that last record where it differed (a resume onto other machines or packages: sessions on A,
+    B, then A again differ at the last resume), else None (the first session, or the same as the last)."""
+    last = records[-1] if records else None
+    if last != record:
+        records.append(record)
+    return last if last is not None and last != record else None
+
+
 def merge(records: Sequence[Mapping]) -> dict:
     """One record for the sessions of a run (a resume may land on another machine): each field's value where
     the sessions agree, else their distinct values joined by `` | `` (flat, so DVC's metrics show it)."""

@@ -259,6 +259,10 @@ def turned_to_switch_margin(spec: EpisodeSpec, target_quat_xyzw, symmetry: int, 
     return dataclasses.replace(spec, yaw_rad=wrap_angle(spec.yaw_rad + side * (margin - margin_rad)))
 
 
+EPISODE_EVENTS = ("table_contacts", "object_contacts", "knock_overs", "ik_failures")
+"""What :class:`ReachTask` counts per episode instead of ending it (``events``), in the episode tables' order."""
+
+
 class ReachTask:
     """One reach episode at a time: the object, its grasp target, the reward, the step count and the events.
 
@@ -285,7 +289,7 @@ class ReachTask:
         home yaw, fixed for the episode (``target_quat_xyzw`` itself in that mode)."""
         self.previous_error = None
         self.steps = 0
-        self.events = {"table_contacts": 0, "object_contacts": 0, "knock_overs": 0, "ik_failures": 0}
+        self.events = dict.fromkeys(EPISODE_EVENTS, 0)
 
     def reset(self, spec: EpisodeSpec, tcp_position, tcp_quat_xyzw):
         """Place ``spec``'s object, compute its grasp target and the starting error; returns the error."""
@@ -295,7 +299,7 @@ class ReachTask:
         self.target_quat_xyzw = self.target_quat_for(tcp_quat_xyzw)
         self.previous_error = self.measure(tcp_position, tcp_quat_xyzw, self.target_position, self.target_quat_xyzw)
         self.steps = 0
-        self.events = {"table_contacts": 0, "object_contacts": 0, "knock_overs": 0, "ik_failures": 0}
+        self.events = dict.fromkeys(EPISODE_EVENTS, 0)
         return self.previous_error
 
     def step(self, tcp_position, tcp_quat_xyzw, *, table_contact: bool, ik_failed: bool, object_contact: bool = False):

@@ -55,7 +55,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import SubprocVecEnv
 
-from dqpipe.compute_record import label, merge, package_changes, package_versions
+from dqpipe.compute_record import add_session, label, merge, package_changes, package_versions
 from dqpipe.config import Params
 from dqpipe.env import ReachEnv
 from dqpipe.errors import DqpipeError, RunStopped
@@ -72,14 +72,13 @@ from dqpipe.learn.checkpoint import latest_checkpoint
 from dqpipe.learn.compute import describe
 from dqpipe.learn.pace import pace_text
 from dqpipe.learn.snapshots import SnapshotPoses, SnapshotScene, SnapshotSet, collect_snapshots_in_workers
-from dqpipe.task import episode_list
+from dqpipe.task import EPISODE_EVENTS, episode_list
 from dqpipe.workers import job_executor, start_fork_server, worker_count
 
 STAGES = ("pretrain", "finetune")
 SNAPSHOT_STREAM = 13  # the posed scenes' seeds: apart from the training, validation and evaluation episodes
 FINETUNE_STREAM = 17  # fine-tuning's agent and env seed: apart from pre-training's
-EPISODE_FIELDS = ("step", "episode", "return", "length", "object_id", "table_contacts", "object_contacts", "knock_overs",
-                  "ik_failures", "linear_error_m", "angle_error_rad")
+EPISODE_FIELDS = ("step", "episode", "return", "length", "object_id", *EPISODE_EVENTS, "linear_error_m", "angle_error_rad")
 
 
 def stage_seed(seed: int, stage: str) -> int:
@@ -379,18 +378,14 @@ class TrainingRun:
             if self.init_replay_buffer is not None:
                 self.model.load_replay_buffer(str(self.init_replay_buffer))
         self.resumed = state is not None
-        # Against the last session's machine: sessions on A, B, then A again is a change at this resume too.
-        if self.compute and this_session != self.compute[-1]:
+        checkpoint_machines = list(self.compute)
+        if add_session(self.compute, this_session) is not None:
             print(f"{self.stage}: warning: resumed on another kind of machine ({label(this_session)}; "
-                  f"the checkpoint's: {', '.join(map(label, self.compute))}): summary.json's compute names both")
-        if not self.compute or this_session != self.compute[-1]:
-            self.compute.append(this_session)  # in session order (merge shows each kind once)
+                  f"the checkpoint's: {', '.join(map(label, checkpoint_machines))}): summary.json's compute names both")
         packages = package_versions()
-        if self.packages and packages != self.packages[-1]:  # against the last session's: A, B, then A is a change too
+        if (last_packages := add_session(self.packages, packages)) is not None:
             print(f"{self.stage}: warning: resumed with other package versions "
-                  f"({', '.join(package_changes(self.packages[-1], packages))}): summary.json's packages names each")
-        if not self.packages or packages != self.packages[-1]:
-            self.packages.append(packages)  # in session order, a set seen before again too (merge shows each once)
+                  f"({', '.join(package_changes(last_packages, packages))}): summary.json's packages names each")
         if sac.aux_snapshots and self.model.policy.aux_head is not None:
             self.model.aux_snapshots = self._collect_snapshots(cached_snapshots)
         return done_steps
